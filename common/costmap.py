@@ -1,0 +1,231 @@
+"""A layered rolling-window costmap with the semantics of ROS costmap_2d.
+
+Layers: static (from a map), obstacle (marking and ray-trace clearing from a
+LaserScan) and inflation. Values: 0 free, 1..252 inflated, 253 inscribed,
+254 lethal, 255 unknown; inflation ``252 * exp(-k * (d - r_inscribed))``.
+Arrays are (rows = y, cols = x) with cell [0, 0] at ``origin``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, Field
+
+from common.grid import OccupancyGrid, crop_window
+
+FREE = 0
+MAX_INFLATED = 252
+INSCRIBED = 253
+LETHAL = 254
+UNKNOWN = 255
+
+
+class CostmapParams(BaseModel):
+    """Local costmap parameters, named as in costmap_2d / Nav2."""
+
+    width_m: float = Field(8.0, gt=0, description="Rolling window width (paper: 8 m).")
+    height_m: float = Field(8.0, gt=0, description="Rolling window height (paper: 8 m).")
+    resolution: float = Field(0.05, gt=0, description="Cell size, m.")
+    footprint_length: float = Field(0.42, gt=0, description="Robot length along x, m (Jackal).")
+    footprint_width: float = Field(0.33, gt=0, description="Robot width along y, m (Jackal).")
+    inflation_radius: float = Field(0.5, ge=0, description="Inflation radius, m (paper: 0.5).")
+    cost_scaling_factor: float = Field(
+        0.5, ge=0, description="k in 252*exp(-k*(d-r_inscribed)), 1/m (paper: 0.5)."
+    )
+    obstacle_range: float = Field(4.0, gt=0, description="Mark hits closer than this, m.")
+    raytrace_range: float = Field(4.5, gt=0, description="Clear free space up to this, m.")
+    inf_is_valid: bool = Field(True, description="Treat inf ranges as max-range (clears).")
+    track_unknown_space: bool = Field(False, description="Unseen obstacle-layer cells are 255.")
+
+    @property
+    def inscribed_radius(self) -> float:
+        return 0.5 * min(self.footprint_length, self.footprint_width)
+
+    @property
+    def circumscribed_radius(self) -> float:
+        return 0.5 * math.hypot(self.footprint_length, self.footprint_width)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (
+            int(round(self.height_m / self.resolution)),
+            int(round(self.width_m / self.resolution)),
+        )
+
+
+@dataclass
+class CostmapGrid:
+    """The master grid of a costmap: what planners and the polar state read."""
+
+    data: np.ndarray  # uint8 (rows, cols)
+    resolution: float
+    origin_x: float
+    origin_y: float
+
+    def world_to_cell(self, x, y):
+        col = np.floor((np.asarray(x) - self.origin_x) / self.resolution).astype(np.int64)
+        row = np.floor((np.asarray(y) - self.origin_y) / self.resolution).astype(np.int64)
+        return row, col
+
+    def cell_to_world(self, row, col):
+        return (
+            self.origin_x + (np.asarray(col) + 0.5) * self.resolution,
+            self.origin_y + (np.asarray(row) + 0.5) * self.resolution,
+        )
+
+    def cost_at(self, x, y, outside: int = FREE) -> np.ndarray:
+        """Cost at world points; ``outside`` for points beyond the window."""
+        row, col = self.world_to_cell(x, y)
+        rows, cols = self.data.shape
+        inside = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
+        out = np.full(np.shape(row), outside, np.uint8)
+        out[inside] = self.data[row[inside], col[inside]]
+        return out
+
+
+def inflate(lethal: np.ndarray, params: CostmapParams) -> np.ndarray:
+    """Inflation costs (uint8) for a boolean lethal mask, as costmap_2d's inflation layer."""
+    if not lethal.any():
+        return np.zeros(lethal.shape, np.uint8)
+    free = np.where(lethal, 0, 1).astype(np.uint8)
+    dist = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) * params.resolution
+    r_ins = params.inscribed_radius
+    decay = MAX_INFLATED * np.exp(-params.cost_scaling_factor * (dist - r_ins))
+    cost = np.where(dist <= params.inflation_radius, decay, 0.0).astype(np.uint8)
+    cost[dist <= r_ins] = INSCRIBED
+    cost[lethal] = LETHAL
+    return cost
+
+
+_SHIFT = 4  # fixed-point bits for sub-cell polygon vertices
+_SUBPIXEL = 1 << _SHIFT
+
+
+@lru_cache(maxsize=16)
+def _beam_directions(angle_min: float, angle_increment: float, n: int) -> tuple[np.ndarray, ...]:
+    angles = angle_min + angle_increment * np.arange(n)
+    return np.cos(angles), np.sin(angles)
+
+
+class LayeredCostmap:
+    """Rolling-window costmap centred on the robot, updated from LaserScans."""
+
+    def __init__(
+        self, params: CostmapParams | None = None, static_map: OccupancyGrid | None = None
+    ):
+        self.params = params or CostmapParams()
+        self.static_map = static_map
+        self.rows, self.cols = self.params.shape
+        fill = UNKNOWN if self.params.track_unknown_space else FREE
+        self._obstacle = np.full((self.rows, self.cols), fill, np.uint8)
+        self._cell = None  # lattice index of the window's lower-left cell
+        self._lattice = (static_map.origin_x, static_map.origin_y) if static_map else (0.0, 0.0)
+
+    @property
+    def origin(self) -> tuple[float, float]:
+        res = self.params.resolution
+        return (self._lattice[0] + self._cell[1] * res, self._lattice[1] + self._cell[0] * res)
+
+    def reset(self) -> None:
+        self._obstacle[:] = UNKNOWN if self.params.track_unknown_space else FREE
+        self._cell = None
+
+    def _roll_to(self, x: float, y: float) -> None:
+        """Move the window so the robot is at its centre, keeping overlapping obstacle cells."""
+        res = self.params.resolution
+        cell = (
+            int(math.floor((y - self._lattice[1]) / res)) - self.rows // 2,
+            int(math.floor((x - self._lattice[0]) / res)) - self.cols // 2,
+        )
+        if self._cell is None or cell == self._cell:
+            self._cell = cell
+            return
+        dr, dc = cell[0] - self._cell[0], cell[1] - self._cell[1]
+        fill = UNKNOWN if self.params.track_unknown_space else FREE
+        shifted = np.full_like(self._obstacle, fill)
+        rs, re = max(0, -dr), min(self.rows, self.rows - dr)
+        cs, ce = max(0, -dc), min(self.cols, self.cols - dc)
+        if rs < re and cs < ce:
+            shifted[rs:re, cs:ce] = self._obstacle[rs + dr : re + dr, cs + dc : ce + dc]
+        self._obstacle = shifted
+        self._cell = cell
+
+    def update(
+        self,
+        ranges: np.ndarray,
+        angle_min: float,
+        angle_increment: float,
+        range_min: float,
+        range_max: float,
+        x: float,
+        y: float,
+        yaw: float,
+        sensor_offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    ) -> CostmapGrid:
+        """Integrate one scan taken at robot pose (x, y, yaw); return the master grid."""
+        p = self.params
+        self._roll_to(x, y)
+        ox, oy = self.origin
+        res = p.resolution
+        c, s = math.cos(yaw), math.sin(yaw)
+        sx = x + c * sensor_offset[0] - s * sensor_offset[1]
+        sy = y + s * sensor_offset[0] + c * sensor_offset[1]
+        ranges = np.asarray(ranges, dtype=np.float64)
+        bc, bs = _beam_directions(
+            float(angle_min) + float(sensor_offset[2]), float(angle_increment), ranges.shape[0]
+        )
+        wc, ws = c * bc - s * bs, s * bc + c * bs  # beam directions in the world frame
+
+        with np.errstate(invalid="ignore"):
+            hit = np.isfinite(ranges) & (ranges >= range_min) & (ranges <= range_max)
+            no_return = (np.isposinf(ranges) if p.inf_is_valid else False) | (ranges > range_max)
+        clear_to = np.where(hit, ranges, np.where(no_return, min(range_max, p.raytrace_range), 0.0))
+        clear_to = np.minimum(clear_to, p.raytrace_range)
+        # Ray-trace clearing: the cells swept by the rays, short of each hit cell, are free.
+        # The rays' union is the star-shaped polygon of their end points, so one polygon
+        # fill clears them all (dense scans leave no gaps between neighbouring rays).
+        shorten = np.maximum(clear_to - res, 0.0)
+        ends = np.stack([(sx - ox + wc * shorten) / res, (sy - oy + ws * shorten) / res], axis=-1)
+        if self._full_circle(angle_increment, ranges.shape[0]):
+            polygon = ends
+        else:
+            polygon = np.vstack([[(sx - ox) / res, (sy - oy) / res], ends])
+        pts = np.round(polygon * _SUBPIXEL).astype(np.int32)
+        cv2.fillPoly(self._obstacle, [pts], FREE, lineType=cv2.LINE_8, shift=_SHIFT)
+        # Mark hits within obstacle range.
+        mark = hit & (ranges <= p.obstacle_range)
+        mc = np.floor((sx + wc[mark] * ranges[mark] - ox) / res).astype(np.int64)
+        mr = np.floor((sy + ws[mark] * ranges[mark] - oy) / res).astype(np.int64)
+        inside = (mr >= 0) & (mr < self.rows) & (mc >= 0) & (mc < self.cols)
+        self._obstacle[mr[inside], mc[inside]] = LETHAL
+        return self.master()
+
+    @staticmethod
+    def _full_circle(angle_increment: float, n: int) -> bool:
+        return abs(angle_increment) * n >= 2 * math.pi - 1e-6
+
+    def static_layer(self) -> np.ndarray:
+        """The static layer in the current window (uint8 costs)."""
+        out = np.zeros((self.rows, self.cols), np.uint8)
+        if self.static_map is None:
+            return out
+        ox, oy = self.origin
+        window = crop_window(self.static_map, ox, oy, self.rows, self.cols)
+        out[window >= 65] = LETHAL
+        if self.params.track_unknown_space:
+            out[window < 0] = UNKNOWN
+        return out
+
+    def master(self) -> CostmapGrid:
+        static = self.static_layer()
+        lethal = (static == LETHAL) | (self._obstacle == LETHAL)
+        cost = inflate(lethal, self.params)
+        unknown = ((static == UNKNOWN) | (self._obstacle == UNKNOWN)) & (cost < INSCRIBED)
+        cost[unknown] = UNKNOWN
+        ox, oy = self.origin
+        return CostmapGrid(cost, self.params.resolution, ox, oy)

@@ -1,0 +1,168 @@
+"""The RL state: the local costmap and the next waypoint as a small image.
+
+Polar (the paper's state): columns = distance from the robot (0 .. max_range),
+rows = angle relative to the robot's yaw, increasing counter-clockwise, with
+straight ahead in the middle row (row n_angle // 2). Channel 0 holds costmap
+costs, channel 1 the waypoint as a small square. Each pixel takes the maximum
+cost over a supersampled patch, so thin or distant obstacles never vanish.
+
+Cartesian variants (paper, Table II): the window rotated by the yaw, the
+window world-aligned with an arrow at the centre, and world-aligned with an
+extra orientation channel.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, Field
+
+from common.costmap import LETHAL, UNKNOWN, CostmapGrid
+from common.geometry import distance_and_bearing, to_robot_frame
+
+WAYPOINT_VALUE = 255
+ARROW_VALUE = 128
+
+ObsKind = Literal["polar", "cart_rotated", "cart_arrow", "cart_channel"]
+
+
+class StateParams(BaseModel):
+    kind: ObsKind = Field("polar", description="Which image the state is.")
+    n_range: int = Field(32, ge=4, description="Polar: columns (distance bins).")
+    n_angle: int = Field(32, ge=4, description="Polar: rows (angle bins).")
+    cart_size: int = Field(32, ge=4, description="Cartesian: image side in pixels.")
+    max_range: float = Field(4.0, gt=0, description="Distance covered (half the 8 m window).")
+    supersample: int = Field(4, ge=1, description="Samples per pixel side (max-pooled).")
+    waypoint_half_size: int = Field(1, ge=0, description="Waypoint square half-side, pixels.")
+
+
+@dataclass
+class State:
+    image: np.ndarray  # uint8 (C, H, W)
+    lost_sight: bool  # the waypoint is outside the area the image covers
+    waypoint_pixel: tuple[int, int] | None  # (row, col)
+
+
+class StateBuilder:
+    """Builds a state image from a costmap, the robot pose and the waypoint."""
+
+    def __init__(self, params: StateParams | None = None):
+        self.params = p = params or StateParams()
+        s = p.supersample
+        if p.kind == "polar":
+            self.height, self.width = p.n_angle, p.n_range
+            rho = (np.arange(p.n_range * s) + 0.5) * p.max_range / (p.n_range * s)
+            dphi = 2 * math.pi / p.n_angle
+            # Row r covers angles centred on (r - n_angle // 2) * dphi.
+            phi = (np.arange(p.n_angle * s) + 0.5) / s * dphi - (p.n_angle // 2 + 0.5) * dphi
+            pr, pp = np.meshgrid(rho, phi, indexing="xy")
+            local = (pr * np.cos(pp), pr * np.sin(pp))
+            self.rotate = True
+        else:
+            n = p.cart_size
+            self.height = self.width = n
+            side = 2 * p.max_range
+            g = (np.arange(n * s) + 0.5) / (n * s) * side - p.max_range
+            # Image row 0 is "up": robot forward (rotated) or world +y (world-aligned).
+            gx, gy = np.meshgrid(g, g[::-1], indexing="xy")
+            if p.kind == "cart_rotated":
+                local = (gy, -gx)  # up = forward (+x robot), right = -y robot
+            else:
+                local = (gx, gy)
+            self.rotate = p.kind == "cart_rotated"
+        self._lx = local[0].astype(np.float32)
+        self._ly = local[1].astype(np.float32)
+        self.channels = 3 if p.kind == "cart_channel" else 2
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return (self.channels, self.height, self.width)
+
+    def obstacle_channel(self, costmap: CostmapGrid, x: float, y: float, yaw: float) -> np.ndarray:
+        res = costmap.resolution
+        if self.rotate:
+            c, s = math.cos(yaw), math.sin(yaw)
+            wx = c * self._lx - s * self._ly
+            wy = s * self._lx + c * self._ly
+        else:
+            wx, wy = self._lx, self._ly
+        map_u = (wx + np.float32(x - costmap.origin_x)) / res - 0.5
+        map_v = (wy + np.float32(y - costmap.origin_y)) / res - 0.5
+        data = costmap.data
+        if (data == UNKNOWN).any():  # unknown space is shown as an obstacle
+            data = np.where(data == UNKNOWN, LETHAL, data).astype(np.uint8)
+        sampled = cv2.remap(
+            data,
+            map_u.astype(np.float32),
+            map_v.astype(np.float32),
+            cv2.INTER_NEAREST,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
+        )
+        s = self.params.supersample
+        return sampled.reshape(self.height, s, self.width, s).max(axis=(1, 3))
+
+    def waypoint_pixel(self, x: float, y: float, yaw: float, wx: float, wy: float):
+        """(row, col) of the waypoint, or None when it is outside the covered area."""
+        p = self.params
+        if p.kind == "polar":
+            dist, bearing = distance_and_bearing(x, y, yaw, wx, wy)
+            if dist >= p.max_range:
+                return None
+            col = int(dist / p.max_range * p.n_range)
+            row = int(round(bearing / (2 * math.pi / p.n_angle))) + p.n_angle // 2
+            return (row % p.n_angle, col)
+        if p.kind == "cart_rotated":
+            fx, fy = to_robot_frame(np.array([wx, wy]), x, y, yaw)
+            u, v = -fy, fx
+        else:
+            u, v = wx - x, wy - y
+        n = p.cart_size
+        col = int(math.floor((u + p.max_range) / (2 * p.max_range) * n))
+        row = int(math.floor((p.max_range - v) / (2 * p.max_range) * n))
+        if not (0 <= row < n and 0 <= col < n):
+            return None
+        return (row, col)
+
+    def build(
+        self, costmap: CostmapGrid, x: float, y: float, yaw: float, wx: float, wy: float
+    ) -> State:
+        p = self.params
+        image = np.zeros(self.shape, np.uint8)
+        image[0] = self.obstacle_channel(costmap, x, y, yaw)
+        pixel = self.waypoint_pixel(x, y, yaw, wx, wy)
+        if pixel is not None:
+            self._draw_square(image[1], pixel, p.waypoint_half_size, wrap_rows=p.kind == "polar")
+        if p.kind == "cart_arrow":
+            self._draw_arrow(image[1], yaw)
+        elif p.kind == "cart_channel":
+            image[2] = np.uint8(
+                round((math.atan2(math.sin(yaw), math.cos(yaw)) + math.pi) / (2 * math.pi) * 255)
+            )
+        return State(image, pixel is None, pixel)
+
+    @staticmethod
+    def _draw_square(channel: np.ndarray, pixel: tuple[int, int], half: int, wrap_rows: bool):
+        rows, cols = channel.shape
+        r, c = pixel
+        rr = np.arange(r - half, r + half + 1)
+        rr = rr % rows if wrap_rows else rr[(rr >= 0) & (rr < rows)]
+        cc = np.arange(max(c - half, 0), min(c + half + 1, cols))
+        channel[np.ix_(rr, cc)] = WAYPOINT_VALUE
+
+    def _draw_arrow(self, channel: np.ndarray, yaw: float):
+        n = self.width
+        centre = (n / 2, n / 2)
+        tip = (centre[0] + 0.3 * n * math.cos(yaw), centre[1] - 0.3 * n * math.sin(yaw))
+        cv2.arrowedLine(
+            channel,
+            (int(centre[0]), int(centre[1])),
+            (int(tip[0]), int(tip[1])),
+            ARROW_VALUE,
+            1,
+            tipLength=0.4,
+        )

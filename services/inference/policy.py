@@ -1,0 +1,172 @@
+"""The served policy: the paper's convolutional encoder and the SAC actor.
+
+Training imports these modules (train what you serve); deployment loads a
+checkpoint into them and acts with the mean of the squashed Gaussian.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0
+
+
+@dataclass
+class NetworkConfig:
+    """Network sizes. Paper: four 3x3 convs of 32 filters (stride 1), 50 features,
+    actor and critic MLPs of "4 fully connected layers of 1024 hidden units", read
+    here as 4 linear layers in total (3 hidden layers of 1024, then the output)."""
+
+    obs_shape: tuple[int, int, int] = (2, 32, 32)
+    conv_filters: int = 32
+    conv_layers: int = 4
+    first_stride: int = 1
+    feature_dim: int = 50
+    hidden_dim: int = 1024
+    mlp_layers: int = 4
+    action_low: tuple[float, float] = (-0.3, -1.2)
+    action_high: tuple[float, float] = (0.5, 1.2)
+
+
+class Encoder(nn.Module):
+    """Convs -> flatten -> linear -> LayerNorm -> tanh (the paper's encoder)."""
+
+    def __init__(self, cfg: NetworkConfig):
+        super().__init__()
+        c, h, w = cfg.obs_shape
+        layers: list[nn.Module] = []
+        for i in range(cfg.conv_layers):
+            layers += [
+                nn.Conv2d(
+                    c if i == 0 else cfg.conv_filters,
+                    cfg.conv_filters,
+                    3,
+                    stride=cfg.first_stride if i == 0 else 1,
+                ),
+                nn.ReLU(),
+            ]
+        self.convs = nn.Sequential(*layers)
+        with torch.no_grad():
+            n = self.convs(torch.zeros(1, c, h, w)).numel()
+        self.head = nn.Sequential(
+            nn.Linear(n, cfg.feature_dim), nn.LayerNorm(cfg.feature_dim), nn.Tanh()
+        )
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        x = obs.float() / 255.0  # uint8 images in, features out
+        return self.head(self.convs(x).flatten(1))
+
+
+def mlp(inp: int, hidden: int, out: int, layers: int) -> nn.Sequential:
+    dims = [inp] + [hidden] * (layers - 1) + [out]
+    mods: list[nn.Module] = []
+    for i in range(len(dims) - 1):
+        mods.append(nn.Linear(dims[i], dims[i + 1]))
+        if i < len(dims) - 2:
+            mods.append(nn.ReLU())
+    return nn.Sequential(*mods)
+
+
+class Actor(nn.Module):
+    """Gaussian policy on encoder features, squashed by tanh, scaled to the action limits."""
+
+    def __init__(self, cfg: NetworkConfig):
+        super().__init__()
+        self.net = mlp(cfg.feature_dim, cfg.hidden_dim, 4, cfg.mlp_layers)
+        low = torch.tensor(cfg.action_low, dtype=torch.float32)
+        high = torch.tensor(cfg.action_high, dtype=torch.float32)
+        self.register_buffer("action_scale", (high - low) / 2)
+        self.register_buffer("action_bias", (high + low) / 2)
+
+    def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mu, log_std = self.net(features).float().chunk(2, dim=-1)
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1)
+        return mu, log_std
+
+    def scale(self, squashed: torch.Tensor) -> torch.Tensor:
+        return squashed * self.action_scale + self.action_bias
+
+    def unscale(self, action: torch.Tensor) -> torch.Tensor:
+        return (action - self.action_bias) / self.action_scale
+
+    def sample(self, features: torch.Tensor):
+        """Reparameterised sample: (action in SI units, log-prob, deterministic action)."""
+        mu, log_std = self(features)
+        std = log_std.exp()
+        u = mu + std * torch.randn_like(mu)
+        squashed = torch.tanh(u)
+        log_prob = (-0.5 * ((u - mu) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        log_prob = log_prob - (
+            torch.log(1 - squashed.pow(2) + 1e-6) + torch.log(self.action_scale)
+        ).sum(-1)
+        return self.scale(squashed), log_prob, self.scale(torch.tanh(mu))
+
+
+class PolicyNetwork(nn.Module):
+    """What is served: encoder + actor."""
+
+    def __init__(self, cfg: NetworkConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = Encoder(cfg)
+        self.actor = Actor(cfg)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """Deterministic actions (the mean, squashed and scaled) for a batch of states."""
+        mu, _ = self.actor(self.encoder(obs))
+        return self.actor.scale(torch.tanh(mu))
+
+
+def pick_device(prefer: str = "auto") -> torch.device:
+    if prefer == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(prefer)
+
+
+class SACPolicy:
+    """Deployment wrapper: loads a checkpoint and acts deterministically on batches."""
+
+    def __init__(
+        self, network: PolicyNetwork, device: torch.device | None = None, meta: dict | None = None
+    ):
+        self.device = device or pick_device()
+        self.network = network.to(self.device).eval()
+        self.meta = meta or {}
+
+    @property
+    def obs_shape(self) -> tuple[int, int, int]:
+        return tuple(self.network.cfg.obs_shape)
+
+    @classmethod
+    def load(cls, path: str | Path, device: str = "auto") -> SACPolicy:
+        dev = pick_device(device)
+        blob = torch.load(Path(path), map_location=dev, weights_only=False)
+        if "policy" not in blob or "network_config" not in blob:
+            raise ValueError(f"{path}: not a sacplanner policy checkpoint")
+        cfg = NetworkConfig(
+            **{k: tuple(v) if isinstance(v, list) else v for k, v in blob["network_config"].items()}
+        )
+        net = PolicyNetwork(cfg)
+        net.load_state_dict(blob["policy"])
+        return cls(net, dev, blob.get("meta", {}))
+
+    @torch.no_grad()
+    def act(self, states: np.ndarray) -> np.ndarray:
+        """(B, C, H, W) uint8 -> (B, 2) float32 (v, w); a single state gives (2,)."""
+        single = states.ndim == 3
+        x = torch.as_tensor(states[None] if single else states, device=self.device)
+        if tuple(x.shape[1:]) != self.obs_shape:
+            raise ValueError(f"state shape {tuple(x.shape[1:])} != policy's {self.obs_shape}")
+        a = self.network(x).float().cpu().numpy()
+        return a[0] if single else a
+
+
+def policy_blob(network: PolicyNetwork, meta: dict) -> dict:
+    """The dictionary a deployment checkpoint holds."""
+    return {"policy": network.state_dict(), "network_config": asdict(network.cfg), "meta": meta}

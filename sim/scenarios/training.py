@@ -1,0 +1,308 @@
+"""The paper's dummy training environment: random obstacle layouts with one waypoint.
+
+Each episode is drawn from a seeded generator and labelled with its family, so
+success can be reported per family. The waypoint is placed as the waypoint
+generator places it: a few metres along a collision-free global path planned on
+the known map. Obstacles that are "unexpected" (dropped on the path, moving) are
+absent from the known map and are seen only by the LiDAR.
+
+Seeds: an episode is fully determined by (split, seed, index); the split is part
+of the generator's entropy, so training and evaluation episodes never coincide.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, Field
+
+from common.costmap import INSCRIBED, CostmapParams, inflate
+from common.geometry import wrap_angle
+from common.grid import OccupancyGrid, empty_grid
+from common.gridpath import PotentialField, navfn_costs, path_length, point_along
+from sim.shapes import border_walls, fill_box, fill_disc, fill_segment
+from sim.world import MovingObstacle, World
+
+FAMILIES = ("open", "doorway", "tight_turn", "obstacle_in_way", "moving_obstacle")
+SPLITS = {"train": 0, "eval": 1, "test": 2}
+
+
+class GeneratorParams(BaseModel):
+    arena_m: float = Field(12.0, description="Side of the square arena, m.")
+    resolution: float = Field(0.05, description="Grid resolution, m.")
+    family_weights: dict[str, float] = Field(
+        default_factory=lambda: {
+            "open": 0.2,
+            "doorway": 0.2,
+            "tight_turn": 0.2,
+            "obstacle_in_way": 0.25,
+            "moving_obstacle": 0.15,
+        }
+    )
+    waypoint_min: float = Field(1.5, description="Shortest path distance to the waypoint, m.")
+    waypoint_max: float = Field(3.5, description="Longest path distance to the waypoint, m.")
+    clearance: float = Field(0.22, description="Free clearance a feasible path keeps, m.")
+
+
+@dataclass
+class Episode:
+    family: str
+    known_map: OccupancyGrid
+    world: World
+    start: tuple[float, float, float]
+    waypoint: tuple[float, float]
+    path: np.ndarray  # (N, 2) global path on the known map, start -> beyond the waypoint
+    path_length: float  # along the path from the start to the waypoint, m
+    seed: tuple[int, int, int]
+
+
+class InfeasibleLayout(Exception):
+    """A random layout without a clear path; the generator draws another."""
+
+
+class TrainingScenarioGenerator:
+    def __init__(self, params: GeneratorParams | None = None, costmap: CostmapParams | None = None):
+        self.params = params or GeneratorParams()
+        self.costmap = costmap or CostmapParams()
+
+    def sample(self, split: str, seed: int, index: int, family: str | None = None) -> Episode:
+        key = (SPLITS[split], int(seed), int(index))
+        rng = np.random.default_rng(list(key))
+        if family is None:
+            names = list(self.params.family_weights)
+            w = np.array([self.params.family_weights[n] for n in names], float)
+            family = names[int(rng.choice(len(names), p=w / w.sum()))]
+        for _ in range(200):
+            try:
+                return self._build(family, rng, key)
+            except InfeasibleLayout:
+                continue
+        raise RuntimeError(f"could not draw a feasible {family} episode for seed {key}")
+
+    # -- layout --------------------------------------------------------------------------
+    def _build(self, family: str, rng: np.random.Generator, key) -> Episode:
+        p = self.params
+        known = empty_grid(p.arena_m, p.arena_m, p.resolution)
+        border_walls(known)
+        half = p.arena_m / 2
+        theta = rng.uniform(-math.pi, math.pi)
+        frame = _Frame(half, half, theta)
+        target = getattr(self, f"_layout_{family}")(known, frame, rng)
+        start = frame.apply(0.0, 0.0)
+        true_grid = known.copy()
+        moving: list[MovingObstacle] = []
+
+        path = self._plan(known, start, frame.apply(*target))
+        s_wp = rng.uniform(p.waypoint_min, min(p.waypoint_max, path_length(path)))
+        if family == "obstacle_in_way":
+            s_ob = max(1.0, rng.uniform(0.35, 0.6) * s_wp)  # leave room to react
+            (ox, oy), _ = point_along(path, s_ob)
+            lateral = rng.uniform(-0.15, 0.15)
+            heading = _heading_at(path, s_ob)
+            ox, oy = ox - lateral * math.sin(heading), oy + lateral * math.cos(heading)
+            if rng.random() < 0.5:
+                fill_disc(true_grid, ox, oy, rng.uniform(0.15, 0.35))
+            else:
+                fill_box(
+                    true_grid,
+                    ox,
+                    oy,
+                    rng.uniform(0.25, 0.6),
+                    rng.uniform(0.25, 0.8),
+                    rng.uniform(-math.pi, math.pi),
+                )
+            s_wp = max(s_wp, s_ob + 1.0)
+        (wx, wy), _ = point_along(path, s_wp)
+        if family == "moving_obstacle":
+            moving.append(self._pedestrian(path, s_wp, rng))
+
+        self._check_feasible(true_grid, start, (wx, wy))
+        yaw0 = _heading_at(path, 0.2)
+        if rng.random() < 0.15:
+            yaw = rng.uniform(-math.pi, math.pi)
+        else:
+            yaw = wrap_angle(yaw0 + rng.uniform(-math.pi / 2, math.pi / 2))
+        world = World(true_grid, moving)
+        if world.collides(start[0], start[1], yaw):
+            raise InfeasibleLayout("start pose in collision")
+        return Episode(
+            family,
+            known,
+            world,
+            (start[0], start[1], yaw),
+            (float(wx), float(wy)),
+            path.astype(np.float32),
+            float(min(s_wp, path_length(path))),
+            key,
+        )
+
+    def _plan(self, grid: OccupancyGrid, start, target) -> np.ndarray:
+        """Global path on the inflated known map (NavFn costs), in world coordinates."""
+        cost = inflate(grid.occupied(), self.costmap)
+        start_cell = _cell(grid, start)
+        goal_cell = _cell(grid, target)
+        if cost[goal_cell] >= INSCRIBED or cost[start_cell] >= INSCRIBED:
+            raise InfeasibleLayout("start or target too close to an obstacle")
+        cells = PotentialField(navfn_costs(cost), start_cell).path_to(goal_cell)
+        if len(cells) < 2:
+            raise InfeasibleLayout("no global path")
+        xs, ys = grid.cell_to_world(cells[:, 0], cells[:, 1])
+        pts = np.stack([xs, ys], axis=-1)
+        pts[0] = start[:2]
+        if path_length(pts) < self.params.waypoint_min:
+            raise InfeasibleLayout("target too close")
+        return pts
+
+    def _check_feasible(self, grid: OccupancyGrid, start, waypoint) -> None:
+        """A path with the clearance must exist in the true world (unexpected obstacles too)."""
+        blocked = inflate(
+            grid.occupied(),
+            self.costmap.model_copy(
+                update={
+                    "footprint_width": 2 * self.params.clearance,
+                    "footprint_length": 2 * self.params.clearance,
+                }
+            ),
+        )
+        costs = np.where(blocked >= INSCRIBED, np.inf, 1.0)
+        s, g = _cell(grid, start), _cell(grid, waypoint)
+        if not (np.isfinite(costs[s]) and np.isfinite(costs[g])):
+            raise InfeasibleLayout("start or waypoint without clearance")
+        if not PotentialField(costs, s).reachable(g):
+            raise InfeasibleLayout("no clear path in the true world")
+
+    def _pedestrian(self, path: np.ndarray, s_wp: float, rng) -> MovingObstacle:
+        speed = rng.uniform(0.3, 0.7)
+        radius = rng.uniform(0.2, 0.3)
+        if rng.random() < 0.5:  # head-on: walks down the path towards the robot, stops in front
+            (bx, by), _ = point_along(path, s_wp + rng.uniform(0.5, 1.5))
+            (ex, ey), _ = point_along(path, 0.0)
+            return MovingObstacle(
+                bx,
+                by,
+                radius,
+                speed,
+                [(ex, ey)],
+                stop_distance=rng.uniform(0.8, 1.3),
+                name="head_on",
+            )
+        s_cross = rng.uniform(0.4, 0.8) * s_wp
+        (cx, cy), _ = point_along(path, s_cross)
+        h = _heading_at(path, s_cross) + math.pi / 2 * rng.choice([-1, 1])
+        d = rng.uniform(1.5, 2.5)
+        return MovingObstacle(
+            cx - d * math.cos(h),
+            cy - d * math.sin(h),
+            radius,
+            speed,
+            [(cx + d * math.cos(h), cy + d * math.sin(h))],
+            start_delay=rng.uniform(0.0, 2.0),
+            name="crossing",
+        )
+
+    # Each layout draws in the task frame (robot at the origin facing +x) and returns
+    # the target the global path is planned to, also in the task frame.
+    def _scatter_boxes(self, grid, frame, rng, n, keep_clear: list[tuple[float, float]]):
+        for _ in range(n):
+            x, y = rng.uniform(-4.0, 4.5), rng.uniform(-4.0, 4.0)
+            if any(math.hypot(x - kx, y - ky) < 1.0 for kx, ky in keep_clear):
+                continue
+            wx, wy = frame.apply(x, y)
+            fill_box(
+                grid,
+                wx,
+                wy,
+                rng.uniform(0.2, 1.2),
+                rng.uniform(0.2, 1.2),
+                rng.uniform(-math.pi, math.pi),
+            )
+
+    def _layout_open(self, grid, frame, rng):
+        ang = rng.uniform(-math.pi / 3, math.pi / 3)
+        dist = rng.uniform(2.5, 4.0)
+        target = (dist * math.cos(ang), dist * math.sin(ang))
+        self._scatter_boxes(grid, frame, rng, rng.integers(3, 9), [(0, 0), target])
+        return target
+
+    def _layout_doorway(self, grid, frame, rng):
+        d = rng.uniform(0.8, 1.8)
+        thick = rng.uniform(0.1, 0.25)
+        door_y = rng.uniform(-1.2, 1.2)
+        door_w = rng.uniform(0.75, 1.1)
+        tilt = rng.uniform(-0.3, 0.3)
+        for y0, y1 in ((-6.0, door_y - door_w / 2), (door_y + door_w / 2, 6.0)):
+            a = frame.apply(d + y0 * math.tan(tilt), y0)
+            b = frame.apply(d + y1 * math.tan(tilt), y1)
+            fill_segment(grid, *a, *b, thick)
+        target = (d + rng.uniform(1.0, 2.2), door_y + rng.uniform(-1.5, 1.5))
+        self._scatter_boxes(grid, frame, rng, rng.integers(0, 3), [(0, 0), target, (d, door_y)])
+        return target
+
+    def _layout_tight_turn(self, grid, frame, rng):
+        side = rng.choice([-1.0, 1.0])
+        width = rng.uniform(0.8, 1.2)  # corridor width
+        length = rng.uniform(0.8, 2.0)  # divider length ahead of the robot
+        gap = rng.uniform(0.75, 1.1)  # opening at the divider's end
+        t = 0.15
+        y_div = side * width / 2  # divider between the robot's corridor and the return one
+        y_out = -side * width / 2  # the robot's outer wall
+        y_ret = y_div + side * width  # the return corridor's outer wall
+        walls = [
+            ((-3.0, y_div), (length, y_div)),
+            ((-3.0, y_out), (length + gap, y_out)),
+            ((length + gap, y_out), (length + gap, y_ret)),
+            ((-3.0, y_ret), (length + gap, y_ret)),
+        ]
+        if rng.random() < 0.4:  # an L-turn instead: open the far end of the return corridor
+            walls = [
+                ((-3.0, y_out), (length + gap, y_out)),
+                ((length + gap, y_out), (length + gap, y_ret + side * 3)),
+                ((-3.0, y_div), (length, y_div)),
+                ((length, y_div), (length, y_ret + side * 3)),
+            ]
+            target = (length + gap / 2, y_div + side * rng.uniform(1.0, 2.0))
+        else:
+            target = (length - rng.uniform(0.5, 1.5), y_div + side * width / 2)
+        for a, b in walls:
+            fill_segment(grid, *frame.apply(*a), *frame.apply(*b), t)
+        return target
+
+    def _layout_obstacle_in_way(self, grid, frame, rng):
+        dist = rng.uniform(3.0, 4.0)
+        ang = rng.uniform(-0.3, 0.3)
+        target = (dist * math.cos(ang), dist * math.sin(ang))
+        keep = [(0, 0), target] + [(f * target[0], f * target[1]) for f in (0.25, 0.5, 0.75)]
+        self._scatter_boxes(grid, frame, rng, rng.integers(0, 5), keep)
+        return target
+
+    def _layout_moving_obstacle(self, grid, frame, rng):
+        return self._layout_obstacle_in_way(grid, frame, rng)
+
+
+@dataclass
+class _Frame:
+    """Task frame -> world: a rotation by ``theta`` about, and a shift to, (cx, cy)."""
+
+    cx: float
+    cy: float
+    theta: float
+
+    def apply(self, x: float, y: float) -> tuple[float, float]:
+        c, s = math.cos(self.theta), math.sin(self.theta)
+        return (self.cx + c * x - s * y, self.cy + s * x + c * y)
+
+
+def _cell(grid: OccupancyGrid, xy) -> tuple[int, int]:
+    row, col = grid.world_to_cell(xy[0], xy[1])
+    rows, cols = grid.shape
+    if not (0 <= row < rows and 0 <= col < cols):
+        raise InfeasibleLayout("point outside the arena")
+    return int(row), int(col)
+
+
+def _heading_at(path: np.ndarray, s: float) -> float:
+    a, _ = point_along(path, max(s - 0.1, 0.0))
+    b, _ = point_along(path, s + 0.1)
+    return math.atan2(b[1] - a[1], b[0] - a[0])

@@ -1,0 +1,165 @@
+"""The 2D world: a static occupancy grid, moving obstacles, and robots that see each other."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.geometry import rectangle_points, to_world_frame
+from common.grid import OccupancyGrid
+
+
+@dataclass
+class MovingObstacle:
+    """A disc (a pedestrian, a cart) that walks along waypoints at a constant speed.
+
+    ``stop_distance``: the obstacle halts when a robot is closer than this in front
+    of it (a pedestrian who stops in front of the robot, case C3).
+    """
+
+    x: float
+    y: float
+    radius: float = 0.25
+    speed: float = 0.5
+    waypoints: list[tuple[float, float]] = field(default_factory=list)
+    stop_distance: float | None = None
+    start_delay: float = 0.0
+    loop: bool = False
+    name: str = "pedestrian"
+    _target: int = 0
+    _elapsed: float = 0.0
+
+    def step(self, dt: float, robots: list[tuple[float, float]]) -> None:
+        self._elapsed += dt
+        if self._elapsed < self.start_delay or self._target >= len(self.waypoints):
+            return
+        tx, ty = self.waypoints[self._target]
+        dx, dy = tx - self.x, ty - self.y
+        dist = math.hypot(dx, dy)
+        if self.stop_distance is not None and dist > 1e-9:
+            for rx, ry in robots:
+                ahead = ((rx - self.x) * dx + (ry - self.y) * dy) / dist
+                if ahead > 0 and math.hypot(rx - self.x, ry - self.y) < self.stop_distance:
+                    return
+        move = self.speed * dt
+        if move >= dist:
+            self.x, self.y = tx, ty
+            self._target += 1
+            if self.loop and self._target >= len(self.waypoints):
+                self._target = 0
+        else:
+            self.x += dx / dist * move
+            self.y += dy / dist * move
+
+
+@dataclass
+class Footprint:
+    length: float = 0.42
+    width: float = 0.33
+
+    def points(self, spacing: float) -> np.ndarray:
+        return rectangle_points(self.length, self.width, spacing)
+
+
+class World:
+    """Static grid + moving obstacles + robot bodies; answers occupancy and collisions."""
+
+    def __init__(
+        self,
+        grid: OccupancyGrid,
+        obstacles: list[MovingObstacle] | None = None,
+        footprint: Footprint | None = None,
+    ):
+        self.grid = grid
+        self.static = grid.occupied()
+        self.obstacles = obstacles or []
+        self.footprint = footprint or Footprint()
+        self._fp_points = self.footprint.points(0.5 * grid.resolution)
+        self.robots: dict[str, tuple[float, float, float]] = {}
+        self.time = 0.0
+
+    @property
+    def resolution(self) -> float:
+        return self.grid.resolution
+
+    @property
+    def origin(self) -> tuple[float, float]:
+        return (self.grid.origin_x, self.grid.origin_y)
+
+    def step(self, dt: float) -> None:
+        positions = [(x, y) for x, y, _ in self.robots.values()]
+        for ob in self.obstacles:
+            ob.step(dt, positions)
+        self.time += dt
+
+    def occupancy(self, exclude_robot: str | None = None) -> np.ndarray:
+        """Boolean grid of everything solid now: walls, moving obstacles, other robots."""
+        occ = self.static.copy()
+        for ob in self.obstacles:
+            self._stamp_disc(occ, ob.x, ob.y, ob.radius)
+        for rid, (x, y, yaw) in self.robots.items():
+            if rid != exclude_robot:
+                self._stamp_points(occ, to_world_frame(self._fp_points, x, y, yaw))
+        return occ
+
+    def _stamp_disc(self, occ: np.ndarray, x: float, y: float, r: float) -> None:
+        res = self.resolution
+        ox, oy = self.origin
+        c0, c1 = int((x - r - ox) / res), int(math.ceil((x + r - ox) / res))
+        r0, r1 = int((y - r - oy) / res), int(math.ceil((y + r - oy) / res))
+        rows, cols = occ.shape
+        c0, c1, r0, r1 = max(c0, 0), min(c1, cols), max(r0, 0), min(r1, rows)
+        if c0 >= c1 or r0 >= r1:
+            return
+        cx = ox + (np.arange(c0, c1) + 0.5) * res
+        cy = oy + (np.arange(r0, r1) + 0.5) * res
+        inside = (cx[None, :] - x) ** 2 + (cy[:, None] - y) ** 2 <= r * r
+        occ[r0:r1, c0:c1] |= inside
+
+    def _stamp_points(self, occ: np.ndarray, pts: np.ndarray) -> None:
+        row, col = self.grid.world_to_cell(pts[:, 0], pts[:, 1])
+        ok = self.grid.in_bounds(row, col)
+        occ[row[ok], col[ok]] = True
+
+    def collides(self, x: float, y: float, yaw: float, occupied: np.ndarray | None = None) -> bool:
+        """Does the footprint at this pose overlap anything solid (or leave the map)?"""
+        occ = self.static if occupied is None else occupied
+        pts = to_world_frame(self._fp_points, x, y, yaw)
+        row, col = self.grid.world_to_cell(pts[:, 0], pts[:, 1])
+        ok = self.grid.in_bounds(row, col)
+        if not ok.all():
+            return True
+        if occ[row, col].any():
+            return True
+        # Discs are checked exactly: rasterising them to cells is coarser than contact.
+        fp_r = math.hypot(self.footprint.length, self.footprint.width) / 2
+        return any(
+            math.hypot(ob.x - x, ob.y - y) < ob.radius + fp_r and self._disc_hits(ob, pts)
+            for ob in self.obstacles
+        )
+
+    @staticmethod
+    def _disc_hits(ob: MovingObstacle, pts: np.ndarray) -> bool:
+        return bool((((pts[:, 0] - ob.x) ** 2 + (pts[:, 1] - ob.y) ** 2) <= ob.radius**2).any())
+
+    def nearest_front_obstacle(
+        self,
+        x: float,
+        y: float,
+        yaw: float,
+        occupied: np.ndarray,
+        max_range: float = 8.0,
+        half_angle: float = math.pi / 4,
+    ) -> float:
+        """Distance to the nearest solid cell within +-half_angle of the yaw (the paper's metric)."""
+        rows, cols = np.nonzero(occupied)
+        if rows.size == 0:
+            return math.inf
+        wx, wy = self.grid.cell_to_world(rows, cols)
+        dx, dy = wx - x, wy - y
+        d = np.hypot(dx, dy)
+        ang = np.abs(np.angle(np.exp(1j * (np.arctan2(dy, dx) - yaw))))
+        sel = (ang <= half_angle) & (d <= max_range)
+        return float(d[sel].min()) if sel.any() else math.inf

@@ -1,0 +1,269 @@
+"""SAC with the RAD and DrQ image augmentations, in one file.
+
+- twin critics on encoder features + action, target critics (and encoder) as an EMA
+  (tau every ``target_update_every`` updates), actor every ``actor_update_every``;
+- learned temperature with target entropy -|A| (optionally floored, so exploration
+  cannot collapse);
+- the encoder is trained by the critic loss only; the actor sees detached features;
+- RAD: a random shift before every encoder pass; DrQ: additionally the critic target
+  averaged over K augmentations and the Q loss over M;
+- optional behaviour-cloning term on demonstrations, decaying to zero.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from contextlib import nullcontext
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from services.inference.policy import Actor, Encoder, NetworkConfig, PolicyNetwork, mlp
+from training.augment import random_shift
+
+
+@dataclass
+class AgentConfig:
+    algo: Literal["sac", "rad", "drq"] = "drq"
+    """sac: no augmentation; rad: random shift; drq: shift + K/M averaging."""
+    lr: float = 1e-3
+    """Adam learning rate of actor, critic and temperature (paper: 1e-3)."""
+    gamma: float = 0.99
+    """Discount factor (paper: 0.99)."""
+    tau: float = 0.01
+    """EMA rate of the target critic and encoder (paper: 0.01)."""
+    target_update_every: int = 2
+    """Updates between target EMA steps (paper: 2)."""
+    actor_update_every: int = 2
+    """Updates between actor and temperature steps (paper: 2)."""
+    init_temperature: float = 0.1
+    """Initial entropy temperature alpha."""
+    alpha_min: float = 0.0
+    """Floor on alpha (0: none, the paper's SAC)."""
+    target_entropy: float | None = None
+    """Target entropy; None: -|A|."""
+    k_aug: int = 2
+    """DrQ: augmentations averaged in the critic target (paper: K=2)."""
+    m_aug: int = 2
+    """DrQ: augmentations averaged in the Q loss."""
+    pad: int = 4
+    """Random-shift amplitude, pixels (paper: +-4)."""
+    bf16: bool = False
+    """bf16 autocast for the forward passes."""
+    channels_last: bool = False
+    """Channels-last memory format for the convolutions."""
+    bc_weight: float = 0.0
+    """Initial weight of the behaviour-cloning loss on demonstrations."""
+    bc_decay_updates: int = 20000
+    """Updates over which the BC weight decays linearly to zero."""
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+
+
+class Critic(nn.Module):
+    def __init__(self, cfg: NetworkConfig):
+        super().__init__()
+        self.q1 = mlp(cfg.feature_dim + 2, cfg.hidden_dim, 1, cfg.mlp_layers)
+        self.q2 = mlp(cfg.feature_dim + 2, cfg.hidden_dim, 1, cfg.mlp_layers)
+
+    def forward(self, features: torch.Tensor, action_unit: torch.Tensor):
+        x = torch.cat([features, action_unit], dim=-1)
+        return self.q1(x).float().squeeze(-1), self.q2(x).float().squeeze(-1)
+
+
+class SACAgent:
+    def __init__(self, cfg: AgentConfig, device: torch.device | str = "cpu", seed: int = 0):
+        self.cfg = cfg
+        self.device = torch.device(device)
+        torch.manual_seed(seed)
+        net = cfg.network
+        self.encoder = Encoder(net).to(self.device)
+        self.actor = Actor(net).to(self.device)
+        self.critic = Critic(net).to(self.device)
+        self.encoder_target = copy.deepcopy(self.encoder).requires_grad_(False)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        if cfg.channels_last:
+            for m in (self.encoder, self.encoder_target):
+                m.to(memory_format=torch.channels_last)
+        self.log_alpha = torch.tensor(
+            math.log(cfg.init_temperature), device=self.device, requires_grad=True
+        )
+        self.target_entropy = -2.0 if cfg.target_entropy is None else cfg.target_entropy
+        self.critic_opt = torch.optim.Adam(
+            list(self.critic.parameters()) + list(self.encoder.parameters()), lr=cfg.lr
+        )
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr, betas=(0.5, 0.999))
+        self.updates = 0
+        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+
+    # -- acting --------------------------------------------------------------------------
+    @property
+    def alpha(self) -> torch.Tensor:
+        return self.log_alpha.exp().clamp(min=self.cfg.alpha_min)
+
+    def _autocast(self):
+        if not self.cfg.bf16:
+            return nullcontext()
+        return torch.autocast(self.device.type, dtype=torch.bfloat16)
+
+    def _prep(self, obs: torch.Tensor) -> torch.Tensor:
+        if self.cfg.channels_last:
+            return obs.contiguous(memory_format=torch.channels_last)
+        return obs
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, sample: bool = True) -> np.ndarray:
+        """Actions (SI units) for a batch of uint8 states; ``sample`` False gives the mean."""
+        x = torch.as_tensor(obs, device=self.device)
+        single = x.ndim == 3
+        if single:
+            x = x[None]
+        with self._autocast():
+            f = self.encoder(self._prep(x))
+            a, _, mean = self.actor.sample(f)
+        out = (a if sample else mean).float().cpu().numpy()
+        return out[0] if single else out
+
+    def policy_network(self) -> PolicyNetwork:
+        """A copy of encoder + actor, what deployment serves."""
+        net = PolicyNetwork(self.cfg.network)
+        net.encoder.load_state_dict(self.encoder.state_dict())
+        net.actor.load_state_dict(self.actor.state_dict())
+        return net
+
+    # -- learning ------------------------------------------------------------------------
+    def _aug(self, obs: torch.Tensor, copies: int) -> torch.Tensor:
+        """``copies`` independently shifted versions stacked along the batch."""
+        if self.cfg.algo == "sac":
+            return obs.repeat(copies, 1, 1, 1)
+        return random_shift(obs.repeat(copies, 1, 1, 1), self.cfg.pad, self.generator)
+
+    def update(
+        self, batch: dict[str, torch.Tensor], demo: dict[str, torch.Tensor] | None = None
+    ) -> dict[str, float]:
+        cfg = self.cfg
+        k = cfg.k_aug if cfg.algo == "drq" else 1
+        m = cfg.m_aug if cfg.algo == "drq" else 1
+        obs, action = batch["obs"], batch["action"]
+        b = obs.shape[0]
+        a_unit = self.actor.unscale(action)
+        metrics: dict[str, float] = {}
+
+        with torch.no_grad(), self._autocast():
+            nxt = self._prep(self._aug(batch["next_obs"], k))
+            f_next = self.encoder(nxt)
+            a_next, logp_next, _ = self.actor.sample(f_next)
+            tq1, tq2 = self.critic_target(self.encoder_target(nxt), self.actor.unscale(a_next))
+            soft = torch.min(tq1, tq2) - self.alpha * logp_next.float()
+            soft = soft.view(k, b).mean(0)
+            target = batch["reward"] + batch["not_done"] * batch["discount"] * soft
+
+        with self._autocast():
+            f = self.encoder(self._prep(self._aug(obs, m)))
+            q1, q2 = self.critic(f, a_unit.repeat(m, 1))
+        tgt = target.repeat(m)
+        critic_loss = F.mse_loss(q1, tgt) + F.mse_loss(q2, tgt)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+        metrics.update(
+            critic_loss=critic_loss.item(), q=q1.mean().item(), target=target.mean().item()
+        )
+
+        if self.updates % cfg.actor_update_every == 0:
+            metrics.update(self._update_actor(f[:b].detach(), demo))
+        if self.updates % cfg.target_update_every == 0:
+            self.soft_update()
+        self.updates += 1
+        return metrics
+
+    def bc_weight(self) -> float:
+        if self.cfg.bc_weight <= 0 or self.cfg.bc_decay_updates <= 0:
+            return 0.0
+        return self.cfg.bc_weight * max(0.0, 1.0 - self.updates / self.cfg.bc_decay_updates)
+
+    def _update_actor(self, features: torch.Tensor, demo) -> dict[str, float]:
+        with self._autocast():
+            a, logp, _ = self.actor.sample(features)
+            q1, q2 = self.critic(features, self.actor.unscale(a))
+        logp = logp.float()
+        actor_loss = (self.alpha.detach() * logp - torch.min(q1, q2)).mean()
+        out = {}
+        w = self.bc_weight()
+        if demo is not None and w > 0:
+            with torch.no_grad(), self._autocast():
+                fd = self.encoder(self._prep(self._aug(demo["obs"], 1)))
+            with self._autocast():
+                mu, _ = self.actor(fd)
+            pred = torch.tanh(mu.float())
+            bc = F.mse_loss(pred, self.actor.unscale(demo["action"]).clamp(-0.999, 0.999))
+            actor_loss = actor_loss + w * bc
+            out["bc_loss"] = bc.item()
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor_opt.step()
+        alpha_loss = (self.log_alpha.exp() * (-logp.detach() - self.target_entropy)).mean()
+        self.alpha_opt.zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        self.alpha_opt.step()
+        out.update(
+            actor_loss=actor_loss.item(), alpha=self.alpha.item(), entropy=-logp.mean().item()
+        )
+        return out
+
+    @torch.no_grad()
+    def soft_update(self) -> None:
+        tau = self.cfg.tau
+        for net, tgt in ((self.critic, self.critic_target), (self.encoder, self.encoder_target)):
+            for p, tp in zip(net.parameters(), tgt.parameters(), strict=True):
+                tp.lerp_(p, tau)
+
+    def pretrain_bc(self, demo_sampler, updates: int) -> float:
+        """Behaviour cloning of encoder + actor on demonstrations (before SAC). Returns the loss."""
+        opt = torch.optim.Adam(
+            list(self.encoder.parameters()) + list(self.actor.parameters()), lr=self.cfg.lr
+        )
+        loss = torch.tensor(0.0)
+        for _ in range(updates):
+            demo = demo_sampler()
+            with self._autocast():
+                mu, _ = self.actor(self.encoder(self._prep(self._aug(demo["obs"], 1))))
+            loss = F.mse_loss(
+                torch.tanh(mu.float()), self.actor.unscale(demo["action"]).clamp(-0.999, 0.999)
+            )
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        self.encoder_target.load_state_dict(self.encoder.state_dict())
+        return float(loss.item())
+
+    # -- checkpoints ---------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {
+            "encoder": self.encoder.state_dict(),
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "encoder_target": self.encoder_target.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "log_alpha": self.log_alpha.detach(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "alpha_opt": self.alpha_opt.state_dict(),
+            "updates": self.updates,
+            "generator": self.generator.get_state(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        for name in ("encoder", "actor", "critic", "encoder_target", "critic_target"):
+            getattr(self, name).load_state_dict(state[name])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+        for name in ("critic_opt", "actor_opt", "alpha_opt"):
+            getattr(self, name).load_state_dict(state[name])
+        self.updates = int(state["updates"])
+        self.generator.set_state(state["generator"])

@@ -1,0 +1,199 @@
+"""The gymnasium training environment ``sacplanner/PolarNav-v0`` (the paper's dummy env).
+
+The observation is built by the deployment code itself: the simulated LiDAR scan
+goes through ``common.costmap.LayeredCostmap`` (static layer = the known map) and
+``common.polar.StateBuilder``. Actions are (v, w) in SI units; v may be negative.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from typing import Literal
+
+import gymnasium as gym
+import numpy as np
+from pydantic import BaseModel, Field
+
+from common.costmap import CostmapGrid, CostmapParams, LayeredCostmap
+from common.geometry import distance_and_bearing
+from common.polar import StateBuilder, StateParams
+from sim.kinematics import DriveLimits, RobotState, step
+from sim.lidar import Lidar, LidarParams
+from sim.scenarios.training import Episode, GeneratorParams, TrainingScenarioGenerator
+from training.reward import RewardParams, obstacle_proximity, reward, timeout_steps
+
+ObsName = Literal["polar", "cart_rotated", "cart_arrow", "cart_channel", "lidar"]
+OUTCOMES = ("goal", "collision", "timeout", "lost_sight")
+
+
+class EnvParams(BaseModel):
+    obs: ObsName = Field("polar", description="State representation.")
+    frame_stack: int = Field(1, ge=1, description="Consecutive states stacked on channels.")
+    dt: float = Field(0.2, gt=0, description="Control period, s (paper: 0.2 s).")
+    split: Literal["train", "eval", "test"] = Field("train", description="Seed split.")
+    family: str | None = Field(None, description="Draw only this family (None: the mix).")
+    timeout_factor: float = Field(3.0, description="Cap = factor x path time at top speed.")
+    timeout_slack: int = Field(30, description="Steps added to the cap.")
+    state: StateParams = Field(default_factory=StateParams)
+    costmap: CostmapParams = Field(default_factory=CostmapParams)
+    lidar: LidarParams = Field(default_factory=LidarParams)
+    limits: DriveLimits = Field(default_factory=DriveLimits)
+    reward: RewardParams = Field(default_factory=RewardParams)
+    generator: GeneratorParams = Field(default_factory=GeneratorParams)
+
+
+class PolarNavEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
+
+    def __init__(
+        self, params: EnvParams | dict | None = None, render_mode: str | None = None, **overrides
+    ):
+        if isinstance(params, dict):
+            params = EnvParams(**params)
+        params = params or EnvParams()
+        if overrides:
+            params = EnvParams(**{**params.model_dump(), **overrides})
+        self.params = p = params
+        self.render_mode = render_mode
+        kind = "polar" if p.obs == "lidar" else p.obs
+        self.state_builder = StateBuilder(p.state.model_copy(update={"kind": kind}))
+        self.lidar = Lidar(p.lidar)
+        self.generator = TrainingScenarioGenerator(p.generator, p.costmap)
+        lim = p.limits
+        self.action_space = gym.spaces.Box(
+            np.array([lim.v_min, -lim.w_max], np.float32),
+            np.array([lim.v_max, lim.w_max], np.float32),
+        )
+        if p.obs == "lidar":
+            n = p.lidar.beams + 3
+            self.observation_space = gym.spaces.Box(-1.0, 1.0, (n * p.frame_stack,), np.float32)
+        else:
+            c, h, w = self.state_builder.shape
+            self.observation_space = gym.spaces.Box(0, 255, (c * p.frame_stack, h, w), np.uint8)
+        self._seed = 0
+        self._index = 0
+        self.episode: Episode | None = None
+        self._frames: deque = deque(maxlen=p.frame_stack)
+
+    # -- gymnasium API -------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = options or {}
+        if seed is not None:
+            self._seed, self._index = int(seed), 0
+        index = int(options.get("index", self._index))
+        self._index = index + 1
+        family = options.get("family", self.params.family)
+        self.episode = ep = self.generator.sample(self.params.split, self._seed, index, family)
+        self.robot = RobotState(*ep.start)
+        self.costmap = LayeredCostmap(self.params.costmap, ep.known_map)
+        self.steps = 0
+        self.max_steps = timeout_steps(
+            ep.path_length,
+            self.params.limits.v_max,
+            self.params.dt,
+            self.params.timeout_factor,
+            self.params.timeout_slack,
+        )
+        self.trajectory = [(self.robot.x, self.robot.y, self.robot.yaw, 0.0, 0.0)]
+        obs_frame, _ = self._observe()
+        self._frames.clear()
+        for _ in range(self.params.frame_stack):
+            self._frames.append(obs_frame)
+        return self._stacked(), self._info("running")
+
+    def step(self, action):
+        p = self.params
+        ep = self.episode
+        v_cmd, w_cmd = (float(a) for a in np.asarray(action, dtype=np.float64).reshape(2))
+        d_old, b_old = self._goal_polar()
+        collided = False
+        sub = 4
+        for s in step(self.robot, v_cmd, w_cmd, p.dt, p.limits, substeps=sub):
+            ep.world.step(p.dt / sub)
+            if ep.world.collides(s.x, s.y, s.yaw):
+                collided = True
+                break
+            self.robot = s
+        self.steps += 1
+        self.trajectory.append(
+            (self.robot.x, self.robot.y, self.robot.yaw, self.robot.v, self.robot.w)
+        )
+        obs_frame, state = self._observe()
+        self._frames.append(obs_frame)
+        d_new, b_new = self._goal_polar()
+        reached = (not collided) and d_new <= p.reward.goal_tolerance
+        prox = obstacle_proximity(self.last_costmap, self.robot.x, self.robot.y, p.reward)
+        r = reward(d_old, b_old, d_new, b_new, collided, reached, prox, p.reward)
+        outcome = "running"
+        if collided:
+            outcome = "collision"
+        elif reached:
+            outcome = "goal"
+        elif state.lost_sight:
+            outcome = "lost_sight"
+        truncated = outcome == "running" and self.steps >= self.max_steps
+        if truncated:
+            outcome = "timeout"
+        terminated = outcome in ("collision", "goal", "lost_sight")
+        return self._stacked(), float(r), terminated, truncated, self._info(outcome)
+
+    def render(self):
+        from sim.render import render_env_frame
+
+        return render_env_frame(self)
+
+    # -- internals -----------------------------------------------------------------------
+    def _goal_polar(self) -> tuple[float, float]:
+        wx, wy = self.episode.waypoint
+        return distance_and_bearing(self.robot.x, self.robot.y, self.robot.yaw, wx, wy)
+
+    def scan(self) -> np.ndarray:
+        world = self.episode.world
+        occ = world.occupancy()
+        return self.lidar.cast(
+            occ,
+            world.resolution,
+            world.origin,
+            self.robot.x,
+            self.robot.y,
+            self.robot.yaw,
+            self.np_random,
+        )
+
+    def _observe(self):
+        ranges = self.scan()
+        lp = self.lidar.params
+        r = self.robot
+        self.last_ranges = ranges
+        self.last_costmap: CostmapGrid = self.costmap.update(
+            ranges, lp.angle_min, lp.angle_increment, lp.range_min, lp.range_max, r.x, r.y, r.yaw
+        )
+        wx, wy = self.episode.waypoint
+        state = self.state_builder.build(self.last_costmap, r.x, r.y, r.yaw, wx, wy)
+        self.last_state = state
+        if self.params.obs == "lidar":
+            d, b = self._goal_polar()
+            rmax = lp.range_max
+            scan = np.minimum(np.nan_to_num(ranges, posinf=rmax), rmax) / rmax
+            vec = np.concatenate(
+                [scan, [min(d / self.params.state.max_range, 1.0), math.sin(b), math.cos(b)]]
+            ).astype(np.float32)
+            return vec, state
+        return state.image, state
+
+    def _stacked(self):
+        return np.concatenate(list(self._frames), axis=0)
+
+    def _info(self, outcome: str) -> dict:
+        d, b = self._goal_polar()
+        return {
+            "outcome": outcome,
+            "family": self.episode.family,
+            "distance": d,
+            "bearing": b,
+            "steps": self.steps,
+            "max_steps": self.max_steps,
+            "episode_seed": self.episode.seed,
+        }
