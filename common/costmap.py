@@ -183,7 +183,9 @@ class LayeredCostmap:
 
         with np.errstate(invalid="ignore"):
             hit = np.isfinite(ranges) & (ranges >= range_min) & (ranges <= range_max)
-            no_return = (np.isposinf(ranges) if p.inf_is_valid else False) | (ranges > range_max)
+            # inf must not sneak in through "> range_max" when it is not valid.
+            over = np.isfinite(ranges) & (ranges > range_max)
+            no_return = (np.isposinf(ranges) if p.inf_is_valid else False) | over
         clear_to = np.where(hit, ranges, np.where(no_return, min(range_max, p.raytrace_range), 0.0))
         clear_to = np.minimum(clear_to, p.raytrace_range)
         # Ray-trace clearing: the cells swept by the rays, short of each hit cell, are free.
@@ -195,7 +197,8 @@ class LayeredCostmap:
             polygon = ends
         else:
             polygon = np.vstack([[(sx - ox) / res, (sy - oy) / res], ends])
-        pts = np.round(polygon * _SUBPIXEL).astype(np.int32)
+        # fillPoly puts pixel centres at integers; cell centres are at +0.5 in cell units.
+        pts = np.round((polygon - 0.5) * _SUBPIXEL).astype(np.int32)
         cv2.fillPoly(self._obstacle, [pts], FREE, lineType=cv2.LINE_8, shift=_SHIFT)
         # Mark hits within obstacle range.
         mark = hit & (ranges <= p.obstacle_range)
@@ -225,7 +228,12 @@ class LayeredCostmap:
         static = self.static_layer()
         lethal = (static == LETHAL) | (self._obstacle == LETHAL)
         cost = inflate(lethal, self.params)
-        unknown = ((static == UNKNOWN) | (self._obstacle == UNKNOWN)) & (cost < INSCRIBED)
+        # As costmap_2d's layer merge: a cell is unknown only if no layer knows it (the
+        # obstacle layer's unknown never hides the map, and a scan reveals map-unknown cells).
+        unknown = self._obstacle == UNKNOWN
+        if self.static_map is not None:
+            unknown &= static == UNKNOWN
+        unknown &= cost < INSCRIBED  # inflation overrides unknown only from inscribed up
         cost[unknown] = UNKNOWN
         ox, oy = self.origin
         return CostmapGrid(cost, self.params.resolution, ox, oy)

@@ -36,8 +36,17 @@ class StateParams(BaseModel):
     n_angle: int = Field(32, ge=4, description="Polar: rows (angle bins).")
     cart_size: int = Field(32, ge=4, description="Cartesian: image side in pixels.")
     max_range: float = Field(4.0, gt=0, description="Distance covered (half the 8 m window).")
-    supersample: int = Field(4, ge=1, description="Samples per pixel side (max-pooled).")
+    supersample: int = Field(
+        4, ge=1, description="Least samples per pixel side (max-pooled); raised to one a cell."
+    )
     waypoint_half_size: int = Field(1, ge=0, description="Waypoint square half-side, pixels.")
+
+
+@dataclass(frozen=True)
+class _Pattern:
+    lx: np.ndarray  # (K, 1024) float32 sample x offsets, cells (robot or world frame)
+    ly: np.ndarray
+    starts: np.ndarray  # index of each pixel's first sample, row-major pixels
 
 
 @dataclass
@@ -52,31 +61,13 @@ class StateBuilder:
 
     def __init__(self, params: StateParams | None = None):
         self.params = p = params or StateParams()
-        s = p.supersample
         if p.kind == "polar":
             self.height, self.width = p.n_angle, p.n_range
-            rho = (np.arange(p.n_range * s) + 0.5) * p.max_range / (p.n_range * s)
-            dphi = 2 * math.pi / p.n_angle
-            # Row r covers angles centred on (r - n_angle // 2) * dphi.
-            phi = (np.arange(p.n_angle * s) + 0.5) / s * dphi - (p.n_angle // 2 + 0.5) * dphi
-            pr, pp = np.meshgrid(rho, phi, indexing="xy")
-            local = (pr * np.cos(pp), pr * np.sin(pp))
-            self.rotate = True
         else:
-            n = p.cart_size
-            self.height = self.width = n
-            side = 2 * p.max_range
-            g = (np.arange(n * s) + 0.5) / (n * s) * side - p.max_range
-            # Image row 0 is "up": robot forward (rotated) or world +y (world-aligned).
-            gx, gy = np.meshgrid(g, g[::-1], indexing="xy")
-            if p.kind == "cart_rotated":
-                local = (gy, -gx)  # up = forward (+x robot), right = -y robot
-            else:
-                local = (gx, gy)
-            self.rotate = p.kind == "cart_rotated"
-        self._lx = local[0].astype(np.float32)
-        self._ly = local[1].astype(np.float32)
+            self.height = self.width = p.cart_size
+        self.rotate = p.kind in ("polar", "cart_rotated")
         self.channels = 3 if p.kind == "cart_channel" else 2
+        self._patterns: dict[float, _Pattern] = {}
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -84,27 +75,75 @@ class StateBuilder:
 
     def obstacle_channel(self, costmap: CostmapGrid, x: float, y: float, yaw: float) -> np.ndarray:
         res = costmap.resolution
-        if self.rotate:
-            c, s = math.cos(yaw), math.sin(yaw)
-            wx = c * self._lx - s * self._ly
-            wy = s * self._lx + c * self._ly
-        else:
-            wx, wy = self._lx, self._ly
-        map_u = (wx + np.float32(x - costmap.origin_x)) / res - 0.5
-        map_v = (wy + np.float32(y - costmap.origin_y)) / res - 0.5
-        data = costmap.data
-        if (data == UNKNOWN).any():  # unknown space is shown as an obstacle
-            data = np.where(data == UNKNOWN, LETHAL, data).astype(np.uint8)
+        pat = self._patterns.get(res)
+        if pat is None:
+            pat = self._patterns[res] = self._pattern(res)
+        c, s = (math.cos(yaw), math.sin(yaw)) if self.rotate else (1.0, 0.0)
+        # Sample offsets (cells) rotated and shifted to the robot; remap's nearest
+        # pixel of (u - 0.5) is cell floor(u).
+        map_u = cv2.addWeighted(pat.lx, c, pat.ly, -s, (x - costmap.origin_x) / res - 0.5)
+        map_v = cv2.addWeighted(pat.lx, s, pat.ly, c, (y - costmap.origin_y) / res - 0.5)
         sampled = cv2.remap(
-            data,
-            map_u.astype(np.float32),
-            map_v.astype(np.float32),
+            np.ascontiguousarray(costmap.data, dtype=np.uint8),
+            map_u,
+            map_v,
             cv2.INTER_NEAREST,
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=0,
         )
-        s = self.params.supersample
-        return sampled.reshape(self.height, s, self.width, s).max(axis=(1, 3))
+        out = np.maximum.reduceat(sampled.ravel(), pat.starts).reshape(self.height, self.width)
+        out[out == UNKNOWN] = LETHAL  # unknown space is shown as an obstacle
+        return out
+
+    def _pattern(self, res: float) -> _Pattern:
+        """Sample points of every pixel, pixel after pixel, in cells from the robot.
+
+        At least ``supersample`` per pixel side, and spaced at most res / sqrt(2) so that
+        every costmap cell in the covered area holds a sample of the pixels it overlaps.
+        """
+        p = self.params
+        gap = res / math.sqrt(2.0)
+        per_pixel = []
+        if p.kind == "polar":
+            depth = p.max_range / p.n_range
+            dphi = 2 * math.pi / p.n_angle
+            n_rho = max(p.supersample, math.ceil(depth / gap))
+            columns = []
+            for col in range(p.n_range):
+                # Outer arcs are the widest: the angular count grows with the distance.
+                n_phi = max(p.supersample, math.ceil((col + 1) * depth * dphi / gap))
+                rho = (col + (np.arange(n_rho) + 0.5) / n_rho) * depth
+                frac = (np.arange(n_phi) + 0.5) / n_phi - 0.5
+                # Row r covers angles centred on (r - n_angle // 2) * dphi.
+                phi = (np.arange(p.n_angle)[:, None] - p.n_angle // 2 + frac[None, :]) * dphi
+                pr = np.broadcast_to(rho[None, None, :], (p.n_angle, n_phi, n_rho))
+                pp = np.broadcast_to(phi[:, :, None], pr.shape)
+                columns.append((pr * np.cos(pp), pr * np.sin(pp)))
+            for row in range(p.n_angle):
+                for lx, ly in columns:
+                    per_pixel.append((lx[row].ravel(), ly[row].ravel()))
+        else:
+            n = p.cart_size
+            size = 2 * p.max_range / n
+            k = max(p.supersample, math.ceil(size / gap))
+            frac = (np.arange(k) + 0.5) / k
+            for row in range(n):
+                # Image row 0 is "up": robot forward (rotated) or world +y (world-aligned).
+                v = np.repeat(p.max_range - (row + frac) * size, k)
+                for col in range(n):
+                    u = np.tile(-p.max_range + (col + frac) * size, k)
+                    # Rotated: up = forward (+x robot), right = -y robot.
+                    per_pixel.append((v, -u) if p.kind == "cart_rotated" else (u, v))
+        counts = np.array([len(lx) for lx, _ in per_pixel])
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        lx = np.concatenate([lx for lx, _ in per_pixel]) / res
+        ly = np.concatenate([ly for _, ly in per_pixel]) / res
+        # One 2-D map for remap; the padding lands far outside every costmap (reads 0).
+        width = 1024
+        pad = -lx.size % width
+        lx = np.concatenate([lx, np.full(pad, -1e6)]).astype(np.float32).reshape(-1, width)
+        ly = np.concatenate([ly, np.full(pad, -1e6)]).astype(np.float32).reshape(-1, width)
+        return _Pattern(lx, ly, starts.astype(np.intp))
 
     def waypoint_pixel(self, x: float, y: float, yaw: float, wx: float, wy: float):
         """(row, col) of the waypoint, or None when it is outside the covered area."""

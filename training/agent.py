@@ -104,7 +104,8 @@ class SACAgent:
     # -- acting --------------------------------------------------------------------------
     @property
     def alpha(self) -> torch.Tensor:
-        return self.log_alpha.exp().clamp(min=self.cfg.alpha_min)
+        """The temperature in use (no gradient: log_alpha is trained by its own loss)."""
+        return self.log_alpha.detach().exp().clamp(min=self.cfg.alpha_min)
 
     def _autocast(self):
         if not self.cfg.bf16:
@@ -192,7 +193,7 @@ class SACAgent:
             a, logp, _ = self.actor.sample(features)
             q1, q2 = self.critic(features, self.actor.unscale(a))
         logp = logp.float()
-        actor_loss = (self.alpha.detach() * logp - torch.min(q1, q2)).mean()
+        actor_loss = (self.alpha * logp - torch.min(q1, q2)).mean()
         out = {}
         w = self.bc_weight()
         if demo is not None and w > 0:

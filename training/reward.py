@@ -14,12 +14,12 @@ from common.costmap import LETHAL, UNKNOWN, CostmapGrid
 
 
 class RewardParams(BaseModel):
-    r_max: float = Field(10.0, gt=0, description="Reward at the waypoint / penalty on collision.")
+    r_max: float = Field(20.0, gt=0, description="Reward at the waypoint / penalty on collision.")
     goal_tolerance: float = Field(0.2, gt=0, description="Distance that counts as d_new = 0, m.")
     negative_progress_factor: float = Field(2.0, description="Multiplier of negative progress.")
     kernel_sigma: float = Field(0.25, gt=0, description="Gaussian kernel sigma, m.")
     kernel_half_width: float = Field(0.5, gt=0, description="Kernel truncated to this square, m.")
-    kernel_weight: float = Field(1.0, ge=0, description="Scale of G(s').")
+    kernel_weight: float = Field(0.5, ge=0, description="Scale of G(s').")
 
 
 def progress(old: float, new: float, factor: float) -> float:

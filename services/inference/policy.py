@@ -19,14 +19,14 @@ LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0
 
 @dataclass
 class NetworkConfig:
-    """Network sizes. Paper: four 3x3 convs of 32 filters (stride 1), 50 features,
+    """Network sizes. Paper: four 3x3 convs of 32 filters (stride 1: ``conv_strides``
+    has one stride per conv, the first configurable as the paper's), 50 features,
     actor and critic MLPs of "4 fully connected layers of 1024 hidden units", read
     here as 4 linear layers in total (3 hidden layers of 1024, then the output)."""
 
     obs_shape: tuple[int, int, int] = (2, 32, 32)
     conv_filters: int = 32
-    conv_layers: int = 4
-    first_stride: int = 1
+    conv_strides: tuple[int, ...] = (1, 1, 1, 1)
     feature_dim: int = 50
     hidden_dim: int = 1024
     mlp_layers: int = 4
@@ -41,15 +41,10 @@ class Encoder(nn.Module):
         super().__init__()
         c, h, w = cfg.obs_shape
         layers: list[nn.Module] = []
-        for i in range(cfg.conv_layers):
+        for i, stride in enumerate(cfg.conv_strides):
             layers += [
-                nn.Conv2d(
-                    c if i == 0 else cfg.conv_filters,
-                    cfg.conv_filters,
-                    3,
-                    stride=cfg.first_stride if i == 0 else 1,
-                ),
-                nn.ReLU(),
+                nn.Conv2d(c if i == 0 else cfg.conv_filters, cfg.conv_filters, 3, stride=stride),
+                nn.ReLU(inplace=True),
             ]
         self.convs = nn.Sequential(*layers)
         with torch.no_grad():

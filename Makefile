@@ -1,0 +1,33 @@
+# SACPlanner Edge. `make demo` and `make test` set everything up on a fresh machine.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test bench lint venv clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/sacplanner render --scenario c1 --out demo/
+
+test: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q --timeout=120 tests
+
+bench: $(STAMP)
+	$(BIN)/sacplanner bench costmap --json bench/out/costmap.json
+	$(BIN)/sacplanner bench polar --json bench/out/polar.json
+	$(BIN)/sacplanner bench env --json bench/out/env.json
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+clean:
+	rm -rf $(VENV) demo bench/out

@@ -1,0 +1,67 @@
+"""``sacplanner eval``: held-out success/collision/timeout/lost-sight rates of a policy."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import Progress
+from rich.table import Table
+
+
+def register(sub) -> None:
+    p = sub.add_parser("eval", help="evaluate a policy on held-out episodes")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--policy", type=Path, help="policy checkpoint (.pt)")
+    src.add_argument("--planner", choices=["sp", "dwa"], help="evaluate a baseline planner")
+    p.add_argument("--episodes", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0, help="seed of the eval split")
+    p.add_argument("--family", default=None, help="one scenario family only")
+    p.add_argument("--envs", type=int, default=8, help="environments in lock-step")
+    p.add_argument("--json", type=Path, default=None, help="write the report here")
+    p.add_argument("--device", default="auto")
+    p.set_defaults(func=run)
+
+
+def _actor(args):
+    from training.evaluate import env_params_for, planner_actor, policy_actor
+
+    if args.policy is not None:
+        from services.inference.policy import SACPolicy
+
+        policy = SACPolicy.load(args.policy, args.device)
+        return policy_actor(policy), env_params_for(policy.meta), str(args.policy)
+    from sacplanner.planners import make_planner
+
+    return planner_actor(make_planner(args.planner)), env_params_for(None), args.planner
+
+
+def print_report(rep: dict, title: str) -> None:
+    table = Table(title=title)
+    for col in ("family", "episodes", "success", "collision", "timeout", "lost sight"):
+        table.add_column(col, justify="right")
+    rows = [("all", rep["overall"])] + list(rep["per_family"].items())
+    for name, r in rows:
+        cells = [f"{100 * r[k]['rate']:.1f}% [{100 * r[k]['ci95'][0]:.1f}, "
+                 f"{100 * r[k]['ci95'][1]:.1f}]"
+                 for k in ("goal", "collision", "timeout", "lost_sight")]
+        table.add_row(name, str(r["episodes"]), *cells)
+    Console().print(table)
+    print(f"mean return {rep['mean_return']:.2f}, mean steps {rep['mean_steps']:.1f}")
+
+
+def run(args) -> int:
+    from training.evaluate import report, run_episodes
+
+    act, params, name = _actor(args)
+    with Progress(transient=True) as bar:
+        task = bar.add_task("eval", total=args.episodes)
+        results = run_episodes(act, args.episodes, args.seed, params, args.envs, args.family,
+                               lambda n: bar.update(task, completed=n))
+    rep = report(results, args.seed) | {"policy": name}
+    print_report(rep, f"{name}: {args.episodes} held-out episodes (eval split, seed {args.seed})")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(rep | {"episodes_detail": results}, indent=1))
+    return 0

@@ -1,0 +1,44 @@
+"""SACPlanner: the shipped policy acting on the polar state of the local costmap."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from common.polar import StateBuilder, StateParams
+from services.inference.planners.base import LocalPlanner, PlannerInput, PlannerOutput
+from services.inference.policy import SACPolicy
+
+DEFAULT_POLICY = Path(__file__).resolve().parents[3] / "models" / "sacplanner-drq.pt"
+
+
+class SACPlanner(LocalPlanner):
+    name = "sac"
+
+    def __init__(self, policy: SACPolicy | str | Path = DEFAULT_POLICY, device: str = "auto"):
+        if not isinstance(policy, SACPolicy):
+            path = Path(policy)
+            if not path.exists():
+                raise FileNotFoundError(f"policy checkpoint not found: {path}")
+            policy = SACPolicy.load(path, device)
+        self.policy = policy
+        state = policy.meta.get("state", {})
+        self.states = StateBuilder(StateParams(**state) if state else StateParams())
+        if self.states.shape != policy.obs_shape:
+            raise ValueError(f"policy expects {policy.obs_shape}, state is {self.states.shape}")
+
+    def state(self, inp: PlannerInput):
+        return self.states.build(inp.costmap, inp.x, inp.y, inp.yaw, *inp.waypoint)
+
+    def plan(self, inp: PlannerInput) -> PlannerOutput:
+        return self.plan_batch([inp])[0]
+
+    def plan_batch(self, inputs: list[PlannerInput]) -> list[PlannerOutput]:
+        """One forward pass for all robots' states."""
+        if not inputs:
+            return []
+        states = [self.state(i) for i in inputs]
+        actions = self.policy.act(np.stack([s.image for s in states]))
+        return [PlannerOutput(float(a[0]), float(a[1]), lost_sight=s.lost_sight)
+                for a, s in zip(actions, states, strict=True)]

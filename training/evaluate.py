@@ -1,0 +1,111 @@
+"""Held-out evaluation: outcome rates with 95% Wilson intervals, per scenario family.
+
+Episodes come from the generator's ``eval`` split, which never meets a training
+seed (the split is part of every episode's seed).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter, defaultdict
+from collections.abc import Callable
+
+import numpy as np
+
+from common.polar import StateParams
+from training.env import OUTCOMES, EnvParams, PolarNavEnv
+
+Z95 = 1.959963984540054
+
+
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """95% Wilson score interval of a binomial proportion."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def rates(outcomes: list[str]) -> dict:
+    n = len(outcomes)
+    counts = Counter(outcomes)
+    out = {"episodes": n}
+    for name in OUTCOMES:
+        k = counts.get(name, 0)
+        lo, hi = wilson_interval(k, n)
+        out[name] = {"count": k, "rate": k / n if n else 0.0, "ci95": [lo, hi]}
+    return out
+
+
+def env_params_for(meta: dict | None, split: str = "eval") -> EnvParams:
+    """The env a policy was trained for (its state format), on the given seed split."""
+    params = EnvParams(split=split)
+    if meta and "state" in meta:
+        params = params.model_copy(update={"state": StateParams(**meta["state"])})
+    if meta and meta.get("obs"):
+        params = params.model_copy(update={"obs": meta["obs"]})
+    return params
+
+
+def run_episodes(act: Callable[[list[PolarNavEnv], np.ndarray], np.ndarray], episodes: int,
+                 seed: int, params: EnvParams, num_envs: int = 8,
+                 family: str | None = None, progress: Callable[[int], None] | None = None
+                 ) -> list[dict]:
+    """Run ``episodes`` episodes in lock-step environments; ``act(envs, obs_batch)``."""
+    num_envs = max(1, min(num_envs, episodes))
+    envs = [PolarNavEnv(params) for _ in range(num_envs)]
+    # Episode k is (split, seed, k): the same set whatever the number of environments.
+    next_index = 0
+    obs, active, returns, results = [], [], [0.0] * num_envs, []
+    for env in envs:
+        o, _ = env.reset(seed=seed, options={"index": next_index, "family": family})
+        next_index += 1
+        obs.append(o)
+        active.append(True)
+    while any(active):
+        actions = act(envs, np.stack(obs))
+        for i, env in enumerate(envs):
+            if not active[i]:
+                continue
+            o, r, term, trunc, info = env.step(actions[i])
+            returns[i] += r
+            obs[i] = o
+            if term or trunc:
+                results.append({"index": env.episode.seed[2], "family": info["family"],
+                                "outcome": info["outcome"], "return": returns[i],
+                                "steps": env.steps})
+                returns[i] = 0.0
+                if progress:
+                    progress(len(results))
+                if next_index < episodes:
+                    obs[i], _ = env.reset(options={"index": next_index, "family": family})
+                    next_index += 1
+                else:
+                    active[i] = False
+    return sorted(results, key=lambda r: r["index"])
+
+
+def report(results: list[dict], seed: int, split: str = "eval") -> dict:
+    by_family: dict[str, list[str]] = defaultdict(list)
+    for r in results:
+        by_family[r["family"]].append(r["outcome"])
+    return {
+        "split": split, "seed": seed,
+        "overall": rates([r["outcome"] for r in results]),
+        "mean_return": float(np.mean([r["return"] for r in results])) if results else 0.0,
+        "mean_steps": float(np.mean([r["steps"] for r in results])) if results else 0.0,
+        "per_family": {f: rates(o) for f, o in sorted(by_family.items())},
+    }
+
+
+def policy_actor(policy) -> Callable:
+    return lambda envs, obs: policy.act(obs)
+
+
+def planner_actor(planner) -> Callable:
+    from training.demos import expert_action
+
+    return lambda envs, obs: np.stack([expert_action(e, planner) for e in envs])

@@ -1,0 +1,72 @@
+"""Training presets: ``paper`` (Table I and the paper's network sizes, for a GPU) and
+``edge-cpu`` (the shipped policy, sized for a 2-core CPU), ``edge-cpu-pure`` (the
+same network trained the paper's way: no demonstrations, 1-step returns)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+from common.polar import StateParams
+from services.inference.policy import NetworkConfig
+from training.agent import AgentConfig
+from training.env import EnvParams
+
+
+@dataclass
+class TrainConfig:
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    """The SAC agent."""
+    env: EnvParams = field(default_factory=EnvParams)
+    """The training environment."""
+    episodes: int = 10000
+    """Training episodes (paper: 10,000)."""
+    random_episodes: int = 10
+    """Episodes of uniform random actions before learning (paper: 10)."""
+    batch_size: int = 128
+    """Mini-batch (paper: 128)."""
+    capacity: int = 1_000_000
+    """Replay capacity (paper: 10^6); memory-mapped, so only what is filled uses RAM."""
+    num_envs: int = 1
+    """Environments stepped in lock-step, their states batched through the actor."""
+    updates_per_step: float = 1.0
+    """Gradient updates per lock-step of all environments."""
+    n_step: int = 1
+    """n-step returns (1: the paper's SAC)."""
+    demo_episodes: int = 0
+    """Episodes of the shortest-path planner stored as demonstrations (0: none)."""
+    bc_pretrain_updates: int = 0
+    """Behaviour-cloning updates of encoder + actor on demonstrations before SAC."""
+    checkpoint_every_s: float = 300.0
+    """Seconds between atomic checkpoints."""
+    threads: int = 2
+    """Torch intra-op threads on CPU."""
+
+
+def _paper() -> TrainConfig:
+    net = NetworkConfig(obs_shape=(2, 68, 116), conv_strides=(1, 1, 1, 1), hidden_dim=1024, mlp_layers=4)
+    env = EnvParams(state=StateParams(n_range=116, n_angle=68))
+    return TrainConfig(agent=AgentConfig(algo="drq", network=net, pad=4, k_aug=2, m_aug=2),
+                       env=env)
+
+
+def _edge_cpu() -> TrainConfig:
+    net = NetworkConfig(obs_shape=(2, 32, 32), conv_strides=(2, 2, 1, 1), hidden_dim=256, mlp_layers=3)
+    agent = AgentConfig(algo="drq", network=net, pad=2, k_aug=2, m_aug=1, alpha_min=0.02,
+                        bc_weight=2.0, bc_decay_updates=30000)
+    return TrainConfig(agent=agent, env=EnvParams(), num_envs=4, updates_per_step=1.0,
+                       n_step=3, demo_episodes=400, bc_pretrain_updates=3000)
+
+
+def _edge_cpu_pure() -> TrainConfig:
+    cfg = _edge_cpu()
+    return replace(cfg, agent=replace(cfg.agent, alpha_min=0.0, bc_weight=0.0), n_step=1,
+                   demo_episodes=0, bc_pretrain_updates=0)
+
+
+PRESETS = {"paper": _paper, "edge-cpu": _edge_cpu, "edge-cpu-pure": _edge_cpu_pure}
+
+
+def preset(name: str) -> TrainConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
+    return PRESETS[name]()

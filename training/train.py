@@ -1,0 +1,266 @@
+"""The training loop: lock-step environments, n-step replay, SAC/RAD/DrQ updates,
+CSV metrics, a learning curve, atomic checkpoints and exact resume."""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import os
+import pickle
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from services.inference.planners.shortest_path import ShortestPathPlanner
+from services.inference.policy import policy_blob
+from training.agent import SACAgent
+from training.demos import expert_action
+from training.env import PolarNavEnv
+from training.presets import TrainConfig
+from training.replay import NStepAccumulator, ReplayBuffer
+
+log = logging.getLogger(__name__)
+
+CSV_FIELDS = ("episode", "env_steps", "updates", "wall_s", "family", "outcome", "return",
+              "length", "success_100", "collision_100", "alpha", "critic_loss", "updates_per_s",
+              "phase")
+
+
+def atomic_save(obj, path: Path) -> None:
+    """Write to a temporary file, fsync, then rename: a kill never leaves half a file."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with open(tmp, "wb") as f:
+        torch.save(obj, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig, out: Path, seed: int, device: str = "cpu",
+                 progress=None):
+        self.cfg, self.out, self.seed = cfg, Path(out), int(seed)
+        self.device = torch.device(device)
+        if self.device.type == "cpu":
+            torch.set_num_threads(cfg.threads)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.agent = SACAgent(cfg.agent, self.device, seed)
+        self.envs = [PolarNavEnv(cfg.env) for _ in range(cfg.num_envs)]
+        shape = self.envs[0].observation_space.shape
+        self.replay = ReplayBuffer(cfg.capacity, shape, self.out / "replay")
+        self.demos = ReplayBuffer(max(1, cfg.demo_episodes * 200), shape, self.out / "demos")
+        self.rng = np.random.default_rng([self.seed, 7])
+        self.episodes = 0
+        self.env_steps = 0
+        self.wall_s = 0.0
+        self.recent: list[str] = []
+        self.phase = "init"
+        self.progress = progress
+        self.metrics: dict[str, float] = {}
+
+    # -- environments -------------------------------------------------------------------
+    def _env_seed(self, i: int) -> int:
+        return self.seed * 1000 + i  # disjoint per env; the eval split never meets them
+
+    def _start_envs(self, next_index: list[int] | None = None):
+        self.obs, self.acc = [], []
+        self.returns = [0.0] * len(self.envs)
+        for i, env in enumerate(self.envs):
+            o, _ = env.reset(seed=self._env_seed(i))
+            if next_index is not None:
+                o, _ = env.reset(options={"index": next_index[i]})
+            self.obs.append(o)
+            self.acc.append(NStepAccumulator(self.cfg.n_step, self.cfg.agent.gamma))
+
+    # -- checkpoints ----------------------------------------------------------------------
+    @property
+    def ckpt_path(self) -> Path:
+        return self.out / "checkpoint.pt"
+
+    def save_checkpoint(self) -> None:
+        state = {
+            "agent": self.agent.state_dict(), "replay": self.replay.state(),
+            "demos": self.demos.state(), "episodes": self.episodes, "env_steps": self.env_steps,
+            "wall_s": self.wall_s, "recent": self.recent, "phase": self.phase,
+            "rng": pickle.dumps(self.rng.bit_generator.state),
+            "env_index": [env._index for env in self.envs],
+            "torch_rng": torch.get_rng_state(), "csv_rows": self._csv_rows,
+        }
+        atomic_save(state, self.ckpt_path)
+        atomic_save(policy_blob(self.agent.policy_network(), self.meta()), self.out / "policy.pt")
+        self.plot_curve()
+        log.info("checkpoint at episode %d, %d updates", self.episodes, self.agent.updates)
+
+    def load_checkpoint(self) -> bool:
+        if not self.ckpt_path.exists():
+            return False
+        state = torch.load(self.ckpt_path, map_location=self.device, weights_only=False)
+        self.agent.load_state_dict(state["agent"])
+        self.replay.restore(state["replay"])
+        self.demos.restore(state["demos"])
+        self.episodes, self.env_steps = state["episodes"], state["env_steps"]
+        self.wall_s, self.recent, self.phase = state["wall_s"], state["recent"], state["phase"]
+        self.rng.bit_generator.state = pickle.loads(state["rng"])
+        torch.set_rng_state(state["torch_rng"])
+        self._truncate_csv(state["csv_rows"])
+        self._start_envs(state["env_index"])
+        return True
+
+    def meta(self) -> dict:
+        return {"episodes": self.episodes, "env_steps": self.env_steps,
+                "updates": self.agent.updates, "wall_s": round(self.wall_s, 1),
+                "seed": self.seed, "algo": self.cfg.agent.algo,
+                "obs": self.cfg.env.obs, "state": self.cfg.env.state.model_dump(),
+                "config": _jsonable(asdict(self.cfg))}
+
+    # -- metrics ----------------------------------------------------------------------------
+    @property
+    def csv_path(self) -> Path:
+        return self.out / "metrics.csv"
+
+    def _truncate_csv(self, rows: int) -> None:
+        """Drop rows written after the checkpoint being resumed."""
+        if not self.csv_path.exists():
+            self._csv_rows = 0
+            return
+        with open(self.csv_path, newline="") as f:
+            lines = list(csv.reader(f))
+        with open(self.csv_path, "w", newline="") as f:
+            csv.writer(f).writerows(lines[: rows + 1])
+        self._csv_rows = rows
+
+    def _log_episode(self, family: str, outcome: str, ret: float, length: int) -> None:
+        self.episodes += 1
+        self.recent = (self.recent + [outcome])[-100:]
+        new = not self.csv_path.exists()
+        row = {
+            "episode": self.episodes, "env_steps": self.env_steps, "updates": self.agent.updates,
+            "wall_s": round(self.wall_s, 2), "family": family, "outcome": outcome,
+            "return": round(ret, 3), "length": length, "success_100": self.success_rate(),
+            "collision_100": self.recent.count("collision") / len(self.recent),
+            "alpha": round(self.agent.alpha.item(), 5),
+            "critic_loss": round(self.metrics.get("critic_loss", float("nan")), 4),
+            "updates_per_s": round(self._ups, 2), "phase": self.phase,
+        }
+        with open(self.csv_path, "a", newline="") as f:
+            w = csv.DictWriter(f, CSV_FIELDS)
+            if new:
+                w.writeheader()
+            w.writerow(row)
+        self._csv_rows += 1
+
+    def success_rate(self) -> float:
+        return self.recent.count("goal") / len(self.recent) if self.recent else 0.0
+
+    def plot_curve(self) -> None:
+        from training.curves import plot_learning_curve
+
+        if self.csv_path.exists():
+            plot_learning_curve(self.csv_path, self.out / "learning_curve.png")
+
+    # -- the loop ----------------------------------------------------------------------------
+    def _step_envs(self, actions: np.ndarray, store_demo: bool = False) -> None:
+        for i, env in enumerate(self.envs):
+            nxt, r, term, trunc, info = env.step(actions[i])
+            self.env_steps += 1
+            self.returns[i] += r
+            for tr in self.acc[i].push(self.obs[i], actions[i], r, nxt, term, trunc):
+                self.replay.add(*tr)
+                if store_demo:
+                    self._demo_episode.setdefault(i, []).append(tr)
+            if term or trunc:
+                if store_demo:
+                    if info["outcome"] == "goal":
+                        for t in self._demo_episode.get(i, []):
+                            self.demos.add(*t)
+                    self._demo_episode[i] = []
+                self._log_episode(info["family"], info["outcome"], self.returns[i], env.steps)
+                self.returns[i] = 0.0
+                nxt, _ = env.reset()
+            self.obs[i] = nxt
+
+    def collect_demonstrations(self) -> None:
+        self.phase = "demos"
+        planner = ShortestPathPlanner(self.cfg.env.limits)
+        self._demo_episode: dict[int, list] = {}
+        target = self.episodes + min(self.cfg.demo_episodes, self.cfg.episodes)
+        while self.episodes < target:
+            actions = np.stack([expert_action(env, planner) for env in self.envs])
+            t0 = time.perf_counter()
+            self._step_envs(actions, store_demo=True)
+            self.wall_s += time.perf_counter() - t0
+            self._report()
+
+    def demo_batch(self):
+        # Half a batch of demonstrations is enough for the BC term and halves its cost.
+        return self.demos.sample(max(1, self.cfg.batch_size // 2), self.rng, self.device)
+
+    def run(self, resume: bool = False) -> dict:
+        cfg = self.cfg
+        self._ups = 0.0
+        self._csv_rows = 0
+        if not (resume and self.load_checkpoint()):
+            if self.csv_path.exists():
+                self.csv_path.unlink()
+            self._start_envs()
+            t0 = time.perf_counter()
+            if cfg.demo_episodes > 0:
+                self.collect_demonstrations()
+                if cfg.bc_pretrain_updates > 0 and len(self.demos) > 0:
+                    self.phase = "bc"
+                    loss = self.agent.pretrain_bc(self.demo_batch, cfg.bc_pretrain_updates)
+                    log.info("behaviour cloning: %d updates, loss %.4f",
+                             cfg.bc_pretrain_updates, loss)
+            self.wall_s += time.perf_counter() - t0
+            self.phase = "random"
+        last_ckpt = time.perf_counter()
+        window_t, window_u = time.perf_counter(), self.agent.updates
+        total = cfg.episodes  # demonstration episodes count towards the budget
+        credit = 0.0
+        while self.episodes < total:
+            t0 = time.perf_counter()
+            learning = self.episodes >= cfg.demo_episodes + cfg.random_episodes
+            if learning:
+                self.phase = "sac"
+                actions = self.agent.act(np.stack(self.obs), sample=True)
+            else:
+                actions = np.stack([env.action_space.sample() for env in self.envs])
+            self._step_envs(actions)
+            if learning and len(self.replay) >= cfg.batch_size:
+                credit += cfg.updates_per_step
+                while credit >= 1.0:
+                    demo = self.demo_batch() if len(self.demos) and self.agent.bc_weight() else None
+                    self.metrics = self.agent.update(
+                        self.replay.sample(cfg.batch_size, self.rng, self.device), demo)
+                    credit -= 1.0
+            self.wall_s += time.perf_counter() - t0
+            now = time.perf_counter()
+            if now - window_t >= 10.0:
+                self._ups = (self.agent.updates - window_u) / (now - window_t)
+                window_t, window_u = now, self.agent.updates
+            self._report()
+            if now - last_ckpt >= cfg.checkpoint_every_s:
+                self.save_checkpoint()
+                last_ckpt = time.perf_counter()
+        self.save_checkpoint()
+        summary = self.meta() | {"success_100": self.success_rate()}
+        (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
+        return summary
+
+    def _report(self) -> None:
+        if self.progress is not None:
+            self.progress(self)
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if hasattr(obj, "model_dump"):
+        return obj.model_dump()
+    return obj
