@@ -47,6 +47,7 @@ class _Pattern:
     lx: np.ndarray  # (K, 1024) float32 sample x offsets, cells (robot or world frame)
     ly: np.ndarray
     starts: np.ndarray  # index of each pixel's first sample, row-major pixels
+    count: int  # samples before the padding
 
 
 @dataclass
@@ -91,15 +92,17 @@ class StateBuilder:
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=0,
         )
-        out = np.maximum.reduceat(sampled.ravel(), pat.starts).reshape(self.height, self.width)
+        samples = sampled.ravel()[: pat.count]  # without the padding
+        out = np.maximum.reduceat(samples, pat.starts).reshape(self.height, self.width)
         out[out == UNKNOWN] = LETHAL  # unknown space is shown as an obstacle
         return out
 
     def _pattern(self, res: float) -> _Pattern:
         """Sample points of every pixel, pixel after pixel, in cells from the robot.
 
-        At least ``supersample`` per pixel side, and spaced at most res / sqrt(2) so that
-        every costmap cell in the covered area holds a sample of the pixels it overlaps.
+        At least ``supersample`` per pixel side, and at most res / sqrt(2) apart: then
+        every cell in the covered area holds a sample (a disc of diameter res always
+        does), so no cell falls between samples, however far or thin.
         """
         p = self.params
         gap = res / math.sqrt(2.0)
@@ -138,12 +141,13 @@ class StateBuilder:
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         lx = np.concatenate([lx for lx, _ in per_pixel]) / res
         ly = np.concatenate([ly for _, ly in per_pixel]) / res
-        # One 2-D map for remap; the padding lands far outside every costmap (reads 0).
+        # One 2-D map for remap, padded to whole rows (the padding is not pooled).
         width = 1024
-        pad = -lx.size % width
-        lx = np.concatenate([lx, np.full(pad, -1e6)]).astype(np.float32).reshape(-1, width)
-        ly = np.concatenate([ly, np.full(pad, -1e6)]).astype(np.float32).reshape(-1, width)
-        return _Pattern(lx, ly, starts.astype(np.intp))
+        count = lx.size
+        pad = -count % width
+        lx = np.concatenate([lx, np.zeros(pad)]).astype(np.float32).reshape(-1, width)
+        ly = np.concatenate([ly, np.zeros(pad)]).astype(np.float32).reshape(-1, width)
+        return _Pattern(lx, ly, starts.astype(np.intp), count)
 
     def waypoint_pixel(self, x: float, y: float, yaw: float, wx: float, wy: float):
         """(row, col) of the waypoint, or None when it is outside the covered area."""

@@ -18,8 +18,26 @@ INC = 2 * math.pi / BEAMS
 AHEAD = BEAMS // 2  # angle 0
 X0 = Y0 = 0.025  # a cell centre: the robot sits in window cell (80, 80), origin (-4, -4)
 
+# The values the hand computations assume, pinned against changes of the defaults.
+BASE = {
+    "width_m": 8.0,
+    "height_m": 8.0,
+    "resolution": RES,
+    "footprint_length": 0.42,
+    "footprint_width": 0.33,  # r_inscribed = 0.165
+    "inflation_radius": 0.5,
+    "cost_scaling_factor": 0.5,
+    "obstacle_range": 4.0,
+    "raytrace_range": 4.5,
+    "inf_is_valid": True,
+    "track_unknown_space": False,
+}
 # No inflation (inscribed radius below a cell): the master grid shows the raw layers.
 RAW = {"footprint_length": 0.01, "footprint_width": 0.01, "inflation_radius": 0.0}
+
+
+def params(**overrides) -> CostmapParams:
+    return CostmapParams(**{**BASE, **overrides})
 
 
 def beam(angle: float) -> int:
@@ -47,16 +65,16 @@ def lethal_cells(grid) -> set[tuple[int, int]]:
 
 @pytest.mark.parametrize("k", [0.5, 10.0])
 def test_inflation_follows_the_costmap_2d_formula(k):
-    params = CostmapParams(cost_scaling_factor=k)  # r_inscribed = 0.165, radius 0.5
+    p = params(cost_scaling_factor=k)
     lethal = np.zeros((41, 41), bool)
     lethal[20, 20] = True
-    cost = inflate(lethal, params)
+    cost = inflate(lethal, p)
     assert cost[20, 20] == LETHAL
     for dr, dc in [(0, 1), (2, 0), (0, -3), (2, 2)]:  # 0.05 .. 0.15 m, all <= 0.165 m
         assert cost[20 + dr, 20 + dc] == INSCRIBED
     for dr, dc in [(0, 4), (-5, 0), (3, 4), (0, 6), (6, 6), (0, 9), (7, 7)]:
         d = math.hypot(dr, dc) * RES  # 0.2 .. 0.495 m
-        expected = 252 * math.exp(-k * (d - params.inscribed_radius))
+        expected = 252 * math.exp(-k * (d - p.inscribed_radius))
         assert abs(int(cost[20 + dr, 20 + dc]) - math.floor(expected)) <= 1, (dr, dc)
     for dr, dc in [(0, 11), (8, 7), (12, 0), (20, 20)]:  # beyond 0.5 m
         assert cost[20 + dr, 20 + dc] == 0
@@ -65,27 +83,27 @@ def test_inflation_follows_the_costmap_2d_formula(k):
 def test_inflation_hand_computed_values():
     lethal = np.zeros((41, 41), bool)
     lethal[20, 20] = True
-    sharp = inflate(lethal, CostmapParams(cost_scaling_factor=10.0))
+    sharp = inflate(lethal, params(cost_scaling_factor=10.0))
     assert sharp[20, 24] == 177  # 252 * exp(-10 * 0.035) = 177.58
     assert sharp[20, 26] == 65  # 252 * exp(-10 * 0.135) = 65.33
     assert sharp[17, 24] == 107  # d = 0.25: 252 * exp(-0.85) = 107.7
-    assert inflate(lethal, CostmapParams())[20, 24] == 247  # k = 0.5: 247.63
+    assert inflate(lethal, params())[20, 24] == 247  # k = 0.5: 247.63
 
 
 def test_inflation_takes_the_nearest_obstacle():
     lethal = np.zeros((41, 41), bool)
     lethal[20, 9] = lethal[20, 31] = True
-    cost = inflate(lethal, CostmapParams(cost_scaling_factor=10.0))
+    cost = inflate(lethal, params(cost_scaling_factor=10.0))
     assert cost[20, 13] == cost[20, 27] == 177  # 0.2 m from the nearer one
     assert cost[20, 20] == 0  # 0.55 m from both
-    assert not inflate(np.zeros((5, 5), bool), CostmapParams()).any()
+    assert not inflate(np.zeros((5, 5), bool), params()).any()
 
 
 # -- marking ---------------------------------------------------------------------------
 
 
 def test_hits_are_marked_within_obstacle_range_and_not_beyond():
-    cm = LayeredCostmap(CostmapParams(obstacle_range=2.5, **RAW))
+    cm = LayeredCostmap(params(obstacle_range=2.5, **RAW))
     left = beam(math.pi / 2)
     grid = update(cm, scan(b360=2.42, b180=2.62, **{f"b{left}": 1.0}))
     assert cm.origin == pytest.approx((-4.0, -4.0))
@@ -96,7 +114,7 @@ def test_hits_are_marked_within_obstacle_range_and_not_beyond():
 
 
 def test_marked_obstacle_is_inflated_in_the_master_grid():
-    cm = LayeredCostmap(CostmapParams())
+    cm = LayeredCostmap(params())
     grid = update(cm, scan(b360=2.02))  # hit cell (80, 120)
     assert grid.data[80, 120] == LETHAL
     assert grid.data[80, 117] == INSCRIBED  # 0.15 m
@@ -108,7 +126,7 @@ def test_marked_obstacle_is_inflated_in_the_master_grid():
 
 
 def test_a_later_ray_through_a_marked_cell_clears_it():
-    cm = LayeredCostmap(CostmapParams(**RAW))
+    cm = LayeredCostmap(params(**RAW))
     diag = beam(math.pi / 4)
     grid = update(cm, scan(b360=2.02, **{f"b{diag}": 1.5}))
     ahead, oblique = (80, 120), (101, 101)  # 1.5 m at 45 deg: 1.06 m = 21 cells each way
@@ -120,7 +138,7 @@ def test_a_later_ray_through_a_marked_cell_clears_it():
 
 
 def test_a_cell_behind_a_hit_is_not_cleared():
-    cm = LayeredCostmap(CostmapParams(**RAW))
+    cm = LayeredCostmap(params(**RAW))
     ten = beam(math.radians(10))
     grid = update(cm, scan(b360=3.02, **{f"b{ten}": 1.5}))
     behind, in_front = (80, 140), (85, 110)  # 1.5 m at 10 deg: (0.285, 1.502) from -4
@@ -137,7 +155,7 @@ def test_a_cell_behind_a_hit_is_not_cleared():
 
 def test_clearing_reaches_the_cell_before_each_hit_symmetrically():
     # Unknown tracking shows exactly which cells the rays swept (the rest stays 255).
-    cm = LayeredCostmap(CostmapParams(track_unknown_space=True, **RAW))
+    cm = LayeredCostmap(params(track_unknown_space=True, **RAW))
     grid = update(cm, scan(1.0))  # a ring at 1 m = 20 cells from the robot's cell centre
     for hit in [(80, 100), (80, 60), (100, 80), (60, 80)]:
         assert grid.data[hit] == LETHAL
@@ -154,7 +172,7 @@ def test_clearing_reaches_the_cell_before_each_hit_symmetrically():
 
 
 def test_nan_beams_neither_mark_nor_clear():
-    cm = LayeredCostmap(CostmapParams(**RAW))
+    cm = LayeredCostmap(params(**RAW))
     update(cm, scan(b360=2.02))
     grid = update(cm, scan(math.nan))
     assert lethal_cells(grid) == {(80, 120)}
@@ -167,7 +185,7 @@ def test_nan_beams_neither_mark_nor_clear():
 
 @pytest.mark.parametrize(("inf_is_valid", "survives"), [(True, False), (False, True)])
 def test_inf_beams_clear_only_when_inf_is_valid(inf_is_valid, survives):
-    cm = LayeredCostmap(CostmapParams(inf_is_valid=inf_is_valid, **RAW))
+    cm = LayeredCostmap(params(inf_is_valid=inf_is_valid, **RAW))
     update(cm, scan(b360=2.02))
     grid = update(cm, scan(math.inf))
     assert (grid.data[80, 120] == LETHAL) == survives
@@ -175,14 +193,14 @@ def test_inf_beams_clear_only_when_inf_is_valid(inf_is_valid, survives):
 
 
 def test_raytrace_range_limits_clearing():
-    cm = LayeredCostmap(CostmapParams(raytrace_range=1.5, **RAW))
+    cm = LayeredCostmap(params(raytrace_range=1.5, **RAW))
     update(cm, scan(b360=2.02))
     grid = update(cm, scan(math.inf))  # clears to 1.45 m only
     assert grid.data[80, 120] == LETHAL
 
 
 def test_out_of_range_readings_are_not_marked():
-    cm = LayeredCostmap(CostmapParams(**RAW))
+    cm = LayeredCostmap(params(**RAW))
     grid = update(cm, scan(b360=0.01, b180=9.0))  # below range_min, above range_max
     assert lethal_cells(grid) == set()
 
@@ -191,7 +209,7 @@ def test_out_of_range_readings_are_not_marked():
 
 
 def test_rolling_keeps_an_obstacle_at_its_world_position():
-    cm = LayeredCostmap(CostmapParams(**RAW))
+    cm = LayeredCostmap(params(**RAW))
     grid = update(cm, scan(b360=2.02))  # world (2.045, 0.025)
     assert lethal_cells(grid) == {(80, 120)}
     x, y = X0 + 0.37, Y0 - 0.23  # 7.4 cells right, 4.6 cells down
@@ -205,7 +223,7 @@ def test_rolling_keeps_an_obstacle_at_its_world_position():
 
 
 def test_an_obstacle_that_left_the_window_is_forgotten():
-    cm = LayeredCostmap(CostmapParams(**RAW))
+    cm = LayeredCostmap(params(**RAW))
     update(cm, scan(b360=2.02))
     update(cm, scan(math.nan), x=-5.0)  # 2.045 m is now 7 m away, outside the 8 m window
     grid = update(cm, scan(math.nan))
@@ -213,7 +231,7 @@ def test_an_obstacle_that_left_the_window_is_forgotten():
 
 
 def test_cells_rolled_in_are_unknown_when_tracking_unknown():
-    cm = LayeredCostmap(CostmapParams(track_unknown_space=True, **RAW))
+    cm = LayeredCostmap(params(track_unknown_space=True, **RAW))
     update(cm, scan(1.0))
     grid = update(cm, scan(math.nan), x=X0 + 1.0)  # 20 cells to the right
     assert grid.data[80, 40] == LETHAL  # the ring's left end (was column 60)
@@ -233,7 +251,7 @@ def test_static_map_obstacles_are_lethal_inflated_and_not_cleared_by_rays():
     static = _map()
     static.data[110:114, 120:124] = OCCUPIED  # a 0.2 m box
     box_x, box_y = static.cell_to_world(*np.nonzero(static.data == OCCUPIED))
-    cm = LayeredCostmap(CostmapParams(), static)
+    cm = LayeredCostmap(params(), static)
     grid = update(cm, scan(math.inf))  # every ray clears the obstacle layer
     # The window snaps to the map's lattice: its origin is a whole number of cells away.
     offset = (np.array(cm.origin) - (static.origin_x, static.origin_y)) / RES
@@ -250,7 +268,7 @@ def test_static_occupancy_threshold():
     static = _map()
     static.data[100, 100] = 64
     static.data[100, 110] = 65
-    grid = update(LayeredCostmap(CostmapParams(**RAW), static), scan(math.nan))
+    grid = update(LayeredCostmap(params(**RAW), static), scan(math.nan))
     assert int((grid.data == LETHAL).sum()) == 1
     assert grid.cost_at(*static.cell_to_world(100, 110)) == LETHAL
 
@@ -259,15 +277,15 @@ def test_static_occupancy_threshold():
 
 
 def test_untracked_unknown_is_free():
-    cm = LayeredCostmap(CostmapParams(**RAW))
+    cm = LayeredCostmap(params(**RAW))
     assert not update(cm, scan(math.nan)).data.any()
     static = _map(fill=MAP_UNKNOWN)
-    grid = update(LayeredCostmap(CostmapParams(**RAW), static), scan(math.nan))
+    grid = update(LayeredCostmap(params(**RAW), static), scan(math.nan))
     assert not grid.data.any()
 
 
 def test_tracked_unknown_without_a_map_is_revealed_by_the_scan_only():
-    cm = LayeredCostmap(CostmapParams(track_unknown_space=True))
+    cm = LayeredCostmap(params(track_unknown_space=True))
     grid = update(cm, scan(math.nan))
     assert (grid.data == UNKNOWN).mean() > 0.99  # nothing seen yet
     grid = update(cm, scan(1.0))
@@ -276,7 +294,7 @@ def test_tracked_unknown_without_a_map_is_revealed_by_the_scan_only():
     assert grid.data[80, 102] == INSCRIBED  # inflation >= inscribed shows through unknown
     assert grid.data[80, 104] == UNKNOWN  # 0.2 m: would be 247 but was never seen
     assert abs(int(grid.data[80, 94]) - 235) <= 1  # inside: 252 * exp(-0.5 * 0.135) = 235.5
-    reset = LayeredCostmap(CostmapParams(track_unknown_space=True))
+    reset = LayeredCostmap(params(track_unknown_space=True))
     update(reset, scan(1.0))
     reset.reset()
     assert (update(reset, scan(math.nan)).data == UNKNOWN).mean() > 0.99
@@ -285,7 +303,7 @@ def test_tracked_unknown_without_a_map_is_revealed_by_the_scan_only():
 def test_tracked_unknown_with_a_map_merges_as_costmap_2d():
     static = _map(origin=(-5.0, -5.0))
     static.data[:, 100:] = MAP_UNKNOWN  # x >= 0 is unmapped
-    cm = LayeredCostmap(CostmapParams(track_unknown_space=True, **RAW), static)
+    cm = LayeredCostmap(params(track_unknown_space=True, **RAW), static)
     grid = update(cm, scan(math.nan))  # nothing seen: the map alone
     assert grid.cost_at(-1.0, 0.0) == 0  # mapped free, though unseen by the scan
     assert grid.cost_at(1.0, 0.0) == UNKNOWN

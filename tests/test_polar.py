@@ -32,8 +32,23 @@ def lit(channel: np.ndarray, value: int | None = None) -> set[tuple[int, int]]:
     return {(int(r), int(c)) for r, c in np.argwhere(mask)}
 
 
-def build(kind="polar", grid=None, pose=(0.0, 0.0, 0.0), waypoint=(1.0, 0.0), **params):
-    sb = StateBuilder(StateParams(kind=kind, **params))
+# The geometry the expected pixels assume, pinned against changes of the defaults.
+GEOMETRY = {
+    "n_range": N,
+    "n_angle": N,
+    "cart_size": N,
+    "max_range": 4.0,
+    "supersample": 4,
+    "waypoint_half_size": 1,
+}
+
+
+def builder(kind="polar") -> StateBuilder:
+    return StateBuilder(StateParams(kind=kind, **GEOMETRY))
+
+
+def build(kind="polar", grid=None, pose=(0.0, 0.0, 0.0), waypoint=(1.0, 0.0)):
+    sb = builder(kind)
     return sb.build(grid if grid is not None else costmap_with(), *pose, *waypoint)
 
 
@@ -107,7 +122,7 @@ def _pixels_touching_cell(x0: float, y0: float, yaw: float) -> set[tuple[int, in
 
 def test_any_single_cell_appears_and_only_in_pixels_it_overlaps():
     rng = np.random.default_rng(7)
-    sb = StateBuilder()
+    sb = builder()
     checked = 0
     while checked < 120:
         row, col = rng.integers(0, 160, 2)

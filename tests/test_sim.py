@@ -13,6 +13,16 @@ from sim.lidar import Lidar, LidarParams
 from sim.shapes import fill_disc
 from sim.world import Footprint, MovingObstacle, World
 
+# Parameters the hand computations assume, pinned against changes of the defaults.
+SENSOR = {"fov": 2 * math.pi, "range_min": 0.05, "range_max": 8.0, "range_noise_std": 0.0}
+LIMITS = DriveLimits(v_max=0.5, v_min=-0.3, w_max=1.2, acc_v=1.0, acc_w=3.0, dec_v=1.5)
+JACKAL = Footprint(0.42, 0.33)
+
+
+def lidar_params(**overrides) -> LidarParams:
+    return LidarParams(**{**SENSOR, **overrides})
+
+
 # -- LiDAR -----------------------------------------------------------------------------
 
 
@@ -50,9 +60,10 @@ def test_lidar_matches_analytic_distances_to_walls_and_corners():
     # An inner corner (walls x >= 7, y >= 8) and a box whose convex corner faces the sensor.
     boxes = [(7.0, 10.0, 0.0, 10.0), (0.0, 10.0, 8.0, 10.0), (4.0, 5.0, 2.0, 3.0)]
     occ = boxes_grid(boxes)
-    lidar = Lidar(LidarParams(beams=720))
+    lidar = Lidar(lidar_params(beams=720))
     sx, sy, yaw = 5.52, 5.03, 0.3
     ranges = lidar.cast(occ, 0.05, (0.0, 0.0), sx, sy, yaw)
+
     # Rays that graze a silhouette corner are left out: a raster can miss a 1 mm clip.
     def analytic(a):
         d = ray_box_distance(sx, sy, yaw + a, boxes)
@@ -79,7 +90,7 @@ def test_lidar_matches_the_analytic_distance_to_a_disc():
     grid = OccupancyGrid(np.zeros((n, n), np.int8), res)
     cx, cy, r = 4.0, 3.0, 0.8
     fill_disc(grid, cx, cy, r)
-    lidar = Lidar(LidarParams(beams=360, range_max=5.0))
+    lidar = Lidar(lidar_params(beams=360, range_max=5.0))
     sx, sy = 1.5, 3.2
     ranges = lidar.cast(grid.occupied(), res, (0.0, 0.0), sx, sy, 0.0)
     dist = math.hypot(cx - sx, cy - sy)
@@ -97,18 +108,18 @@ def test_lidar_matches_the_analytic_distance_to_a_disc():
 
 def test_lidar_reads_inf_when_nothing_is_in_range():
     occ = boxes_grid([(9.5, 10.0, 0.0, 10.0)], size=20.0)  # a wall 9 m away
-    lidar = Lidar(LidarParams(beams=90, range_max=8.0))
+    lidar = Lidar(lidar_params(beams=90, range_max=8.0))
     assert np.isinf(lidar.cast(occ, 0.05, (0.0, 0.0), 0.5, 5.0, 0.0)).all()
-    ranges = Lidar(LidarParams(beams=90, range_max=9.5)).cast(occ, 0.05, (0.0, 0.0), 0.5, 5.0, 0.0)
+    ranges = Lidar(lidar_params(beams=90, range_max=9.5)).cast(occ, 0.05, (0.0, 0.0), 0.5, 5.0, 0.0)
     assert ranges[45] == pytest.approx(9.0, abs=0.01)  # angle 0 with range_max 9.5
 
 
 def test_lidar_beam_angles_and_field_of_view():
-    full = LidarParams(beams=360)
+    full = lidar_params(beams=360)
     assert full.angle_min == pytest.approx(-math.pi)
     assert full.angle_increment == pytest.approx(2 * math.pi / 360)
     assert full.angle_max == pytest.approx(math.pi - 2 * math.pi / 360)  # no duplicate beam
-    front = LidarParams(beams=181, fov=math.pi)
+    front = lidar_params(beams=181, fov=math.pi)
     assert front.angle_min == pytest.approx(-math.pi / 2)
     assert front.angle_increment == pytest.approx(math.pi / 180)
     assert front.angle_max == pytest.approx(math.pi / 2)
@@ -128,7 +139,7 @@ def test_lidar_beam_angles_and_field_of_view():
 
 def test_lidar_noise_is_seeded_and_unbiased():
     occ = boxes_grid([(7.0, 10.0, 0.0, 10.0)])
-    lidar = Lidar(LidarParams(beams=720, fov=0.2, range_noise_std=0.02))
+    lidar = Lidar(lidar_params(beams=720, fov=0.2, range_noise_std=0.02))
     a = lidar.cast(occ, 0.05, (0.0, 0.0), 5.0, 5.0, 0.0, np.random.default_rng(1))
     b = lidar.cast(occ, 0.05, (0.0, 0.0), 5.0, 5.0, 0.0, np.random.default_rng(1))
     np.testing.assert_array_equal(a, b)
@@ -141,14 +152,14 @@ def test_lidar_noise_is_seeded_and_unbiased():
 
 
 def test_commands_are_clipped_to_the_speed_limits():
-    lim = DriveLimits()  # v in [-0.3, 0.5], |w| <= 1.2
+    lim = LIMITS  # v in [-0.3, 0.5], |w| <= 1.2
     assert lim.clip_command(1.0, 2.0) == (0.5, 1.2)
     assert lim.clip_command(-1.0, -2.0) == (-0.3, -1.2)
     assert lim.clip_command(0.2, -0.4) == (0.2, -0.4)
 
 
 def test_acceleration_and_deceleration_ramp_per_tick():
-    lim = DriveLimits()  # acc_v 1.0, dec_v 1.5, acc_w 3.0
+    lim = LIMITS  # acc_v 1.0, dec_v 1.5, acc_w 3.0
     v, w, speeds = 0.0, 0.0, []
     for _ in range(4):
         v, w = lim.ramp(v, w, 2.0, 2.0, 0.2)  # commands beyond the limits
@@ -165,7 +176,7 @@ def test_acceleration_and_deceleration_ramp_per_tick():
 
 
 def test_step_ramps_within_the_tick_and_integrates_the_substeps():
-    states = step(RobotState(1.0, 2.0, 0.0), 0.5, 0.0, 0.2, DriveLimits(), substeps=4)
+    states = step(RobotState(1.0, 2.0, 0.0), 0.5, 0.0, 0.2, LIMITS, substeps=4)
     assert [round(s.v, 9) for s in states] == [0.05, 0.1, 0.15, 0.2]
     # Each 0.05 s substep moves at its ramped speed: 0.05 * (0.05 + 0.1 + 0.15 + 0.2).
     assert states[-1].x == pytest.approx(1.0 + 0.025)
@@ -181,7 +192,7 @@ def test_arc_integration_is_exact_on_a_circle():
     # Many ticks at constant speed stay on the circle and close it after 4 pi seconds.
     state = RobotState(0.0, 0.0, 0.0, 0.5, 0.5)
     for _ in range(40):
-        state = step(state, 0.5, 0.5, math.pi / 10, DriveLimits(), substeps=1)[-1]
+        state = step(state, 0.5, 0.5, math.pi / 10, LIMITS, substeps=1)[-1]
         assert math.hypot(state.x, state.y - 1.0) == pytest.approx(1.0, abs=1e-9)
     assert (state.x, state.y, state.yaw) == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
     assert integrate_arc(1.0, 1.0, math.pi / 2, 0.4, 0.0, 2.0) == pytest.approx(
@@ -195,11 +206,11 @@ def test_arc_integration_is_exact_on_a_circle():
 def wall_world(obstacles=None) -> World:
     grid = OccupancyGrid(np.zeros((100, 100), np.int8), 0.05)  # 5 x 5 m
     grid.data[:, 60:] = OCCUPIED  # x >= 3.0
-    return World(grid, obstacles)
+    return World(grid, obstacles, JACKAL)
 
 
 def test_footprint_collides_with_a_wall_at_its_true_extent():
-    world = wall_world()  # footprint 0.42 x 0.33
+    world = wall_world()
     assert not world.collides(2.7, 2.5, 0.0)  # front edge at 2.91
     assert world.collides(2.83, 2.5, 0.0)  # front edge at 3.04
     assert not world.collides(2.8, 2.5, math.pi / 2)  # sideways: half-width 0.165 -> 2.965
@@ -259,7 +270,7 @@ def test_moving_obstacle_start_delay_and_loop():
 
 def test_moving_obstacle_stops_in_front_of_a_robot_but_not_for_one_behind():
     ahead = MovingObstacle(0.0, 0.0, speed=0.5, waypoints=[(5.0, 0.0)], stop_distance=1.0)
-    world = World(OccupancyGrid(np.zeros((10, 10), np.int8), 0.5, -2.5, -2.5), [ahead])
+    world = World(OccupancyGrid(np.zeros((10, 10), np.int8), 0.5, -2.5, -2.5), [ahead], JACKAL)
     world.robots["r"] = (1.5, 0.0, math.pi)
     for _ in range(100):
         world.step(0.125)

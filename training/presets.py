@@ -63,7 +63,17 @@ def _edge_cpu_pure() -> TrainConfig:
                    demo_episodes=0, bc_pretrain_updates=0)
 
 
-PRESETS = {"paper": _paper, "edge-cpu": _edge_cpu, "edge-cpu-pure": _edge_cpu_pure}
+def _smoke() -> TrainConfig:
+    """A tiny network and budget: for tests and a quick look, not for a policy to ship."""
+    cfg = _edge_cpu()
+    net = replace(cfg.agent.network, hidden_dim=64, mlp_layers=2)
+    return replace(cfg, agent=replace(cfg.agent, network=net, bc_decay_updates=400),
+                   num_envs=2, batch_size=32, capacity=20000, demo_episodes=4,
+                   bc_pretrain_updates=50, threads=1)
+
+
+PRESETS = {"paper": _paper, "edge-cpu": _edge_cpu, "edge-cpu-pure": _edge_cpu_pure,
+           "smoke": _smoke}
 
 
 def preset(name: str) -> TrainConfig:

@@ -1,0 +1,490 @@
+"""The on-board robot agent: scans out, velocity commands in, safety decided on board.
+
+Three activities, each on its own thread:
+
+- sensors: each scan from the driver goes out as Odometry then LaserScan under
+  one new seq, both stamped with the scan's time on the robot clock; the
+  shield gets the scan too.
+- commands (a Zenoh callback): a VelocityCommand on this robot's cmd_vel key is
+  decoded, matched to a scan this agent sent (seq and stamp) and judged by the
+  watchdog; an accepted one wakes the control loop at once.
+- control: at `control_hz`, on each accepted command and at the watchdog's
+  deadline it applies shield(watchdog.output(...)) to the driver. It also
+  checks that the edge is there (a Zenoh link and a live inference service),
+  and publishes Status and, re-sent every `goal_period_s`, the goal and the
+  planner choice (the edge replans only on a new goal_id).
+
+Everything published from the control thread uses congestion control DROP so
+a congested link can never block the watchdog; what is dropped is re-sent.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections import Counter, OrderedDict, deque
+from contextlib import ExitStack
+from dataclasses import dataclass, field
+from typing import Any, Literal, get_args
+
+import msgpack
+import numpy as np
+import zenoh
+from pydantic import BaseModel, Field, model_validator
+
+from common import keys
+from common.codec import MessageError, decode, encode
+from common.config import AgentZenohSettings, SacpSettings
+from common.messages import (
+    Goal,
+    LaserScan,
+    Odometry,
+    Status,
+    StatusState,
+    VelocityCommand,
+)
+from common.transport import is_connected, open_session_retrying
+from robot_agent.drivers.base import Driver, GoalPose, SensorFrame
+from robot_agent.shield import SafetyShield
+from robot_agent.watchdog import DEFAULT_COMMAND_TIMEOUT, DEFAULT_MAX_COMMAND_AGE, LatencyWatchdog
+from sim.kinematics import DriveLimits
+from sim.world import Footprint
+
+log = logging.getLogger(__name__)
+
+Planner = Literal["sac", "dwa", "sp"]  # the inference service's planner names
+PLANNERS: tuple[str, ...] = get_args(Planner)
+UNKNOWN_SCAN = "unknown_scan"  # drop reason: the (seq, stamp) echoed is not a scan we sent
+SENT_SCANS_KEPT = 32  # 6 s at 5 Hz, far past max_command_age
+LATENCY_SAMPLES = 100_000
+SENSOR_WAIT_S = 0.1  # how often the sensor thread looks at the stop flag
+WARNING_INTERVAL_S = 1.0  # a flood of bad commands logs once a second, with the count
+STOPPED_STATES = ("stopped_timeout", "stopped_stale", "stopped_session")
+
+
+class ShieldSettings(BaseModel):
+    """The on-board safety shield (see robot_agent.shield for the reasons behind the defaults)."""
+
+    enabled: bool = Field(True, description="Check every command against the latest scan.")
+    horizon_s: float = Field(1.0, gt=0, description="Minimum time to collision kept, s.")
+    slow_margin: float = Field(0.05, ge=0, description="Footprint margin for slowing down, m.")
+    stop_margin: float = Field(0.02, ge=0, description="Footprint margin for stopping, m.")
+
+
+class AgentSettings(SacpSettings):
+    """Robot agent settings; every field is also read from `SACP_<FIELD>` (nested with `__`)."""
+
+    robot_id: str = Field(
+        "r1",
+        pattern=keys.ROBOT_ID_PATTERN,
+        description="Robot id used when the command line gives none.",
+    )
+    rate_hz: float = Field(
+        5.0,
+        gt=0,
+        description="Sensor rate of the simulated LiDAR, Hz (paper: 5 Hz); commands answer "
+        "scans, so it is the command rate too.",
+    )
+    control_hz: float = Field(
+        20.0,
+        gt=0,
+        description="Rate at which watchdog and shield decisions are applied between scans, Hz.",
+    )
+    command_timeout: float = Field(
+        DEFAULT_COMMAND_TIMEOUT,
+        gt=0,
+        description="Stop when no fresh command arrived for this long, s: one 0.2 s scan period "
+        "+ 40 ms jitter, below the Jackal base controller's 0.25 s.",
+    )
+    max_command_age: float = Field(
+        DEFAULT_MAX_COMMAND_AGE,
+        gt=0,
+        description="Drop a command whose echoed scan stamp is older than this on arrival, s: "
+        "under one scan period, so a command always answers the newest scan.",
+    )
+    status_hz: float = Field(4.0, gt=0, le=50, description="Status messages per second.")
+    goal_period_s: float = Field(
+        1.0, gt=0, description="Goal and planner choice are re-sent this often, s."
+    )
+    goal_tolerance: float = Field(
+        0.3, gt=0, description="Status says goal_reached within this distance, m."
+    )
+    planner: Planner | None = Field(
+        None, description="Local planner to ask the edge for (None: the edge's default)."
+    )
+    required_service: str | None = Field(
+        "inference",
+        description="Service whose liveliness token must be present for the robot to move "
+        "(None: a Zenoh link is enough).",
+    )
+    connect_timeout_s: float = Field(30.0, gt=0, description="Wait this long for the edge, s.")
+    footprint_length: float = Field(0.42, gt=0, description="Robot length along x, m (Jackal).")
+    footprint_width: float = Field(0.33, gt=0, description="Robot width along y, m (Jackal).")
+    limits: DriveLimits = Field(default_factory=DriveLimits)
+    shield: ShieldSettings = Field(default_factory=ShieldSettings)
+    zenoh: AgentZenohSettings = Field(default_factory=AgentZenohSettings)
+
+    @model_validator(mode="after")
+    def _timeout_covers_a_period(self) -> AgentSettings:
+        if self.command_timeout <= 1.0 / self.rate_hz:
+            raise ValueError(
+                f"command_timeout {self.command_timeout} s must exceed the sensor period "
+                f"{1.0 / self.rate_hz:.3f} s, or the robot stops between any two commands"
+            )
+        return self
+
+
+@dataclass
+class AgentMetrics:
+    """Counters and timings of one agent (read by tests and latency benchmarks)."""
+
+    scans_sent: int = 0
+    accepted: int = 0
+    rejected: int = 0  # malformed payloads and commands naming another robot
+    dropped: Counter[str] = field(default_factory=Counter)  # watchdog reasons + unknown_scan
+    latencies: deque[float] = field(default_factory=lambda: deque(maxlen=LATENCY_SAMPLES))
+    watchdog_durations: Counter[str] = field(default_factory=Counter)  # s in each state
+    state_durations: Counter[str] = field(default_factory=Counter)  # s in each Status state
+
+    @property
+    def dropped_stale(self) -> int:
+        return self.dropped["stale"]
+
+    def summary(self) -> dict[str, Any]:
+        """A JSON-ready digest: counts, latency percentiles (ms), time per state (s)."""
+        latency_ms = np.asarray(self.latencies, dtype=np.float64) * 1000.0
+        percentiles: dict[str, float] = {}
+        if latency_ms.size:
+            percentiles = {f"p{q}": float(np.percentile(latency_ms, q)) for q in (50, 95, 99)}
+            percentiles["max"] = float(latency_ms.max())
+        return {
+            "scans_sent": self.scans_sent,
+            "accepted": self.accepted,
+            "rejected": self.rejected,
+            "dropped": dict(self.dropped),
+            "latency_ms": percentiles,
+            "watchdog_s": {k: round(v, 3) for k, v in self.watchdog_durations.items()},
+            "state_s": {k: round(v, 3) for k, v in self.state_durations.items()},
+        }
+
+
+class RobotAgent:
+    """Runs one robot against the edge. Use as a context manager, or `start()` / `stop()`."""
+
+    def __init__(self, robot_id: str, driver: Driver, settings: AgentSettings | None = None):
+        self.robot_id = keys.validate_robot_id(robot_id)
+        self.driver = driver
+        self.settings = s = settings or AgentSettings()
+        self.metrics = AgentMetrics()
+        self.watchdog = LatencyWatchdog(s.command_timeout, s.max_command_age, s.limits)
+        self.shield = (
+            SafetyShield(
+                Footprint(s.footprint_length, s.footprint_width),
+                s.limits,
+                s.shield.horizon_s,
+                s.shield.slow_margin,
+                s.shield.stop_margin,
+            )
+            if s.shield.enabled
+            else None
+        )
+        self.state: StatusState = "idle"
+        self._control_period = 1.0 / s.control_hz
+        self._lock = threading.Lock()  # watchdog, shield, metrics, sent scans
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._sent: OrderedDict[int, float] = OrderedDict()  # seq -> stamp of recent scans
+        self._seq = 0
+        self._services_alive: set[str] = set()
+        # Unique across restarts of this agent: the edge replans on a goal_id it has not seen.
+        self._goal_id = time.time_ns() // 1_000_000
+        self._goal: GoalPose | None = None
+        self._last_warning: dict[str, float] = {}
+        self._exit = ExitStack()
+        self._threads: list[threading.Thread] = []
+        self._session: zenoh.Session | None = None
+
+    # -- life cycle ------------------------------------------------------------------------
+    def start(self) -> RobotAgent:
+        """Connect to the edge (waiting up to connect_timeout_s) and start the loops."""
+        if self._session is not None:
+            return self
+        s = self.settings
+        try:
+            self._session = self._exit.enter_context(
+                open_session_retrying(s.zenoh, timeout_s=s.connect_timeout_s)
+            )
+            self._declare(self._session)
+        except BaseException:
+            self._exit.close()
+            self._session = None
+            raise
+        for name, target in (("sensors", self._sensor_loop), ("control", self._control_loop)):
+            thread = threading.Thread(target=target, name=f"{self.robot_id}-{name}", daemon=True)
+            thread.start()
+            self._threads.append(thread)
+        log.info("robot %s: agent started", self.robot_id)
+        return self
+
+    def stop(self) -> None:
+        """Stop the loops, command zero velocity, close the session."""
+        self._stop.set()
+        self._wake.set()
+        for thread in self._threads:
+            thread.join()
+        self._threads.clear()
+        if self._session is not None:
+            self.driver.apply(0.0, 0.0, "idle")
+        self._exit.close()
+        self._session = None
+
+    def run(self, duration: float | None = None) -> None:
+        """Run until `duration` s have passed (forever if None) or KeyboardInterrupt."""
+        with self:
+            self._stop.wait(duration)
+
+    def __enter__(self) -> RobotAgent:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def _declare(self, session: zenoh.Session) -> None:
+        def publisher(topic: keys.Topic, priority: zenoh.Priority, express: bool = False):
+            return session.declare_publisher(
+                keys.robot_key(self.robot_id, topic),
+                priority=priority,
+                express=express,
+                congestion_control=zenoh.CongestionControl.DROP,  # late sensor data is no use
+            )
+
+        self._odom_pub = publisher(keys.Topic.ODOM, zenoh.Priority.REAL_TIME, express=True)
+        self._scan_pub = publisher(keys.Topic.SCAN, zenoh.Priority.REAL_TIME, express=True)
+        self._status_pub = publisher(keys.Topic.STATUS, zenoh.Priority.DATA)
+        self._goal_pub = publisher(keys.Topic.GOAL, zenoh.Priority.DATA)
+        self._planner_pub = publisher(keys.Topic.PLANNER, zenoh.Priority.DATA)
+        self._token = session.liveliness().declare_token(keys.robot_alive_key(self.robot_id))
+        self._cmd_sub = session.declare_subscriber(
+            keys.robot_key(self.robot_id, keys.Topic.CMD_VEL), self._on_command
+        )
+        if self.settings.required_service is not None:
+            self._service_sub = session.liveliness().declare_subscriber(
+                keys.service_alive_wildcard(self.settings.required_service),
+                self._on_service_liveliness,
+                history=True,
+            )
+
+    # -- sensors ---------------------------------------------------------------------------
+    def _sensor_loop(self) -> None:
+        while not self._stop.is_set():
+            frame = self.driver.read_scan(SENSOR_WAIT_S)
+            if frame is None:
+                continue
+            try:
+                self._send_frame(frame)
+            except ValueError as err:  # a driver's scan that is no valid LaserScan: skip it
+                self._warn("bad_scan", f"robot {self.robot_id}: scan not sent: {err}")
+
+    def _send_frame(self, frame: SensorFrame) -> None:
+        odom, g = frame.odom, frame.geometry
+        with self._lock:
+            seq = self._seq
+            self._seq += 1
+            header = {"robot_id": self.robot_id, "seq": seq, "stamp": frame.stamp}
+            odom_msg = Odometry(
+                **header,
+                frame_id=odom.frame_id,
+                x=odom.x,
+                y=odom.y,
+                yaw=odom.yaw,
+                v=odom.v,
+                w=odom.w,
+            )
+            scan_msg = LaserScan(
+                **header,
+                frame_id=g.frame_id,
+                angle_min=g.angle_min,
+                angle_max=g.angle_max,
+                angle_increment=g.angle_increment,
+                range_min=g.range_min,
+                range_max=g.range_max,
+                sensor_x=g.sensor_x,
+                sensor_y=g.sensor_y,
+                sensor_yaw=g.sensor_yaw,
+                ranges=frame.ranges,
+            )
+            # Registered before sending: the answer may come back before put() returns.
+            self._sent[seq] = frame.stamp
+            if len(self._sent) > SENT_SCANS_KEPT:
+                self._sent.popitem(last=False)
+            if self.shield is not None:
+                self.shield.set_scan(scan_msg, (odom.x, odom.y, odom.yaw))
+            self.metrics.scans_sent += 1
+        self._odom_pub.put(encode(odom_msg))
+        self._scan_pub.put(encode(scan_msg))
+
+    # -- commands --------------------------------------------------------------------------
+    def _on_command(self, sample: zenoh.Sample) -> None:
+        now = time.monotonic()
+        try:
+            cmd = decode(sample.payload, VelocityCommand)
+        except MessageError as err:
+            self._reject("malformed", f"malformed cmd_vel rejected: {err}")
+            return
+        if cmd.robot_id != self.robot_id:
+            self._reject("wrong_robot", f"cmd_vel on {self.robot_id}'s key is for {cmd.robot_id}")
+            return
+        with self._lock:
+            reason = self._judge(cmd, now)
+            if reason is None:
+                self.metrics.accepted += 1
+            else:
+                self.metrics.dropped[reason] += 1
+            count = self.metrics.dropped[reason] if reason is not None else 0
+        if reason is None:
+            self._wake.set()
+            return
+        self._warn(
+            reason,
+            f"robot {self.robot_id}: cmd_vel seq {cmd.seq} dropped ({reason}, "
+            f"age {now - cmd.stamp:.3f} s; {count} so far)",
+        )
+
+    def _judge(self, cmd: VelocityCommand, now: float) -> str | None:
+        """Why `cmd` is dropped, or None once the watchdog accepted it (lock held)."""
+        if self._sent.get(cmd.seq) != cmd.stamp:
+            return UNKNOWN_SCAN  # not the answer to any scan this agent sent
+        self.metrics.latencies.append(now - cmd.stamp)
+        if self.watchdog.on_command(cmd, now):
+            return None
+        return str(self.watchdog.last_drop)
+
+    def _reject(self, kind: str, message: str) -> None:
+        with self._lock:
+            self.metrics.rejected += 1
+            count = self.metrics.rejected
+        self._warn(kind, f"robot {self.robot_id}: {message} ({count} rejected so far)")
+
+    def _warn(self, kind: str, message: str) -> None:
+        now = time.monotonic()
+        if now - self._last_warning.get(kind, -math.inf) >= WARNING_INTERVAL_S:
+            self._last_warning[kind] = now
+            log.warning(message)
+
+    def _on_service_liveliness(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._services_alive.add(key)
+            else:
+                self._services_alive.discard(key)
+
+    # -- control ---------------------------------------------------------------------------
+    def _control_loop(self) -> None:
+        now = time.monotonic()
+        next_tick = next_status = next_goal = now
+        last = now
+        while not self._stop.is_set():
+            with self._lock:
+                deadline = self.watchdog.deadline()
+            wake_at = min(
+                next_tick, next_status, next_goal, math.inf if deadline is None else deadline
+            )
+            self._wake.wait(max(0.0, wake_at - time.monotonic()))
+            self._wake.clear()
+            if self._stop.is_set():
+                break
+            now = time.monotonic()
+            status_due, goal_due = now >= next_status, now >= next_goal
+            if status_due:
+                next_status = now + 1.0 / self.settings.status_hz
+            if goal_due:
+                next_goal = now + self.settings.goal_period_s
+            if now >= next_tick:
+                next_tick += self._control_period
+                if next_tick <= now:  # behind schedule: skip ticks rather than rush them
+                    next_tick = now + self._control_period
+            try:
+                self._control_step(now, now - last)
+                if status_due:
+                    self._publish_status(now)
+                if goal_due:
+                    self._publish_goal(now)
+            except Exception:
+                # Whatever broke, the robot must not go on with its last command.
+                log.exception("robot %s: control loop failed; commanding a stop", self.robot_id)
+                self.driver.apply(0.0, 0.0, self.state)
+                self._stop.wait(self._control_period)  # no busy loop while it stays broken
+            last = now
+
+    def _control_step(self, now: float, elapsed: float) -> None:
+        edge_ok = self._session is not None and is_connected(self._session)
+        odom = self.driver.read_odom()
+        with self._lock:
+            if self.settings.required_service is not None:
+                edge_ok = edge_ok and bool(self._services_alive)
+            self.watchdog.set_session(edge_ok)
+            v, w, watchdog_state = self.watchdog.output(now, odom.v, odom.w, self._control_period)
+            shield_state = "clear"
+            if self.shield is not None:
+                v, w, shield_state = self.shield.filter(v, w, (odom.x, odom.y, odom.yaw))
+            state = self._status_state(watchdog_state, shield_state, odom.x, odom.y)
+            self.metrics.watchdog_durations[watchdog_state] += elapsed
+            self.metrics.state_durations[state] += elapsed
+        self.driver.apply(v, w, state)
+        if state != self.state:
+            log.info("robot %s: %s -> %s", self.robot_id, self.state, state)
+            self.state = state
+
+    def _status_state(
+        self, watchdog_state: str, shield_state: str, x: float, y: float
+    ) -> StatusState:
+        """One state for operators: a stop's cause first, then the shield, then the goal."""
+        if watchdog_state in STOPPED_STATES:
+            return watchdog_state
+        if shield_state != "clear":
+            return shield_state
+        distance = self._distance_to_goal(x, y)
+        if distance is not None and distance <= self.settings.goal_tolerance:
+            return "goal_reached"
+        return watchdog_state
+
+    def _distance_to_goal(self, x: float, y: float) -> float | None:
+        goal = self._goal
+        return None if goal is None else math.hypot(goal.x - x, goal.y - y)
+
+    def _publish_status(self, now: float) -> None:
+        odom = self.driver.read_odom()
+        with self._lock:
+            cmd = self.watchdog.command
+            m = self.metrics
+            status = Status(
+                robot_id=self.robot_id,
+                stamp=now,
+                state=self.state,
+                command_age=None if cmd is None else max(0.0, now - cmd.stamp),
+                distance_to_goal=self._distance_to_goal(odom.x, odom.y),
+                detail=f"accepted {m.accepted}, dropped {m.dropped.total()}, rejected {m.rejected}",
+            )
+        self._status_pub.put(encode(status))
+
+    def _publish_goal(self, now: float) -> None:
+        goal = self.driver.goal()
+        if goal is not None:
+            if self._goal is not None and goal != self._goal:
+                self._goal_id += 1
+            self._goal = goal
+            message = Goal(
+                robot_id=self.robot_id,
+                stamp=now,
+                frame_id=goal.frame_id,
+                x=goal.x,
+                y=goal.y,
+                yaw=goal.yaw,
+                goal_id=self._goal_id,
+            )
+            self._goal_pub.put(encode(message))
+        if self.settings.planner is not None:
+            self._planner_pub.put(msgpack.packb({"planner": self.settings.planner}))

@@ -1,0 +1,179 @@
+"""Safety shield: the last check of each command against the newest raw LiDAR scan, on board.
+
+It does not plan; the edge does. It catches what the edge cannot know in time
+(a scan newer than the one a command answers) or gets wrong. Like Nav2's
+collision_monitor "approach" behaviour, it forward-simulates the commanded
+(v, w) arc and limits speed so the time to collision stays at least
+``horizon_s``; when even braking would be too late it stops, still letting the
+robot turn on the spot (checked the same way) or back away from what is ahead.
+
+Defaults (Jackal-sized robot, 0.5 m/s, 1.5 m/s^2 braking):
+
+- ``horizon_s = 1.0``: at 0.5 m/s it looks 0.5 m ahead, six times the 0.083 m
+  braking distance and more than the 0.2 m the robot covers on the oldest
+  perception the watchdog lets it act on (0.39 s), yet short enough not to
+  second-guess the planner: one cruising at 0.4 m/s is first slowed 0.4 m
+  (+ margin) from an obstacle on its path, and C3's pedestrian stops 0.54 m
+  from the robot's front.
+- ``slow_margin = 0.05 m`` (one costmap cell) around the footprint for the
+  slow-down: through a 0.85 m doorway a centred robot keeps 0.26 m each side.
+- ``stop_margin = 0.02 m``: about a 2D LiDAR's range accuracy.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numpy as np
+
+from common.geometry import to_robot_frame, to_world_frame
+from common.messages import LaserScan
+from sim.kinematics import DriveLimits
+from sim.world import Footprint
+
+ShieldState = Literal["clear", "shield_slow", "shield_stop"]
+Pose = tuple[float, float, float]
+
+PATH_RESOLUTION = 0.02  # m any footprint point travels between two checked poses
+MAX_ARC_SAMPLES = 200
+# A point counts as hit only if it gets deeper into the footprint than it started,
+# by more than this: stops a point sitting on the margin from blocking every motion.
+DEPTH_TOLERANCE = 1e-3
+
+
+def scan_points(scan: LaserScan) -> np.ndarray:
+    """(N, 2) returns in the robot frame, keeping only real measurements (ROS semantics).
+
+    NaN (erroneous), +inf (no return), -inf (too close, REP 117) and anything
+    outside [range_min, range_max] are dropped.
+    """
+    ranges = np.asarray(scan.ranges, dtype=np.float64)
+    angles = scan.angle_min + scan.angle_increment * np.arange(ranges.size)
+    with np.errstate(invalid="ignore"):  # comparisons with NaN are simply False
+        valid = np.isfinite(ranges) & (ranges >= scan.range_min) & (ranges <= scan.range_max)
+    r, a = ranges[valid], angles[valid]
+    in_sensor = np.stack([r * np.cos(a), r * np.sin(a)], axis=-1)
+    return to_world_frame(in_sensor, scan.sensor_x, scan.sensor_y, scan.sensor_yaw)
+
+
+class SafetyShield:
+    """Filters (v, w) against the latest scan: unchanged, slowed, or stopped."""
+
+    def __init__(
+        self,
+        footprint: Footprint | None = None,
+        limits: DriveLimits | None = None,
+        horizon_s: float = 1.0,
+        slow_margin: float = 0.05,
+        stop_margin: float = 0.02,
+    ) -> None:
+        if horizon_s <= 0 or not 0 <= stop_margin <= slow_margin:
+            raise ValueError(
+                f"need horizon_s > 0 and 0 <= stop_margin <= slow_margin, got {horizon_s}, "
+                f"{stop_margin}, {slow_margin}"
+            )
+        self.footprint = footprint or Footprint()
+        self.limits = limits or DriveLimits()
+        self.horizon_s = horizon_s
+        self.slow_margin = slow_margin
+        self.stop_margin = stop_margin
+        self._half = np.array([self.footprint.length / 2, self.footprint.width / 2])
+        self._points: np.ndarray | None = None
+        self._scan_pose: Pose | None = None
+
+    def set_scan(self, scan: LaserScan, pose: Pose | None = None) -> None:
+        """Use `scan` from now on; `pose` (odometry at the scan) enables motion compensation."""
+        self._points = scan_points(scan)
+        self._scan_pose = pose
+
+    def filter(
+        self, v: float, w: float, pose: Pose | None = None
+    ) -> tuple[float, float, ShieldState]:
+        """The command to apply instead of (v, w), and the shield's state.
+
+        `pose` is the odometry now; with a pose given to `set_scan` too, the scan
+        points are moved into the current robot frame (the robot drives on
+        between 5 Hz scans). Without any scan yet the shield is blind: it stops.
+        A reverse command is checked along its own (backward) arc, so reversing
+        away from an obstacle in front passes untouched when the rear is clear.
+        """
+        if v == 0.0 and w == 0.0:
+            return 0.0, 0.0, "clear"
+        if self._points is None:
+            return 0.0, 0.0, "shield_stop"
+        return self._decide(self._current_points(pose), v, w)
+
+    def _decide(self, points: np.ndarray, v: float, w: float) -> tuple[float, float, ShieldState]:
+        times, depth, depth0 = self._arc_depths(points, v, w)
+        t_slow = _first_contact(times, depth, depth0, self.slow_margin)
+        if t_slow is None:
+            return v, w, "clear"
+        t_stop = _first_contact(times, depth, depth0, self.stop_margin)
+        if t_slow == 0.0 or (t_stop is not None and t_stop <= self._braking_time(v, w)):
+            # Driving on is out; turning on the spot may still be fine (checked the same way).
+            w_turn = self._decide(points, 0.0, w)[1] if v != 0.0 and w != 0.0 else 0.0
+            return 0.0, w_turn, "shield_stop"
+        # Scaling v and w together keeps the predicted path, so the contact stays where it
+        # was predicted and the time to reach it becomes exactly the horizon.
+        scale = t_slow / self.horizon_s
+        return v * scale, w * scale, "shield_slow"
+
+    def _current_points(self, pose: Pose | None) -> np.ndarray:
+        if pose is None or self._scan_pose is None:
+            return self._points
+        return to_robot_frame(to_world_frame(self._points, *self._scan_pose), *pose)
+
+    def _braking_time(self, v: float, w: float) -> float:
+        """Time to brake to rest from (v, w): slowing is no use once contact is nearer."""
+        return max(abs(v) / self.limits.dec_v, abs(w) / self.limits.acc_w)
+
+    def _arc_depths(
+        self, points: np.ndarray, v: float, w: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Sample times (K,), each point's box distance to the footprint at each pose (K, N),
+        and at the start (N,), for the points outside the bare footprint.
+
+        The box distance max(|x| - L/2, |y| - W/2) is negative inside the rectangle, so a
+        point is within margin m of the footprint where it is below m. Points already
+        inside the bare footprint are the robot's own body or too late to help with.
+        """
+        reach = float(np.hypot(*(self._half + self.slow_margin)))
+        sweep_speed = abs(v) + abs(w) * reach
+        samples = min(
+            MAX_ARC_SAMPLES, max(1, math.ceil(self.horizon_s * sweep_speed / PATH_RESOLUTION))
+        )
+        times = self.horizon_s * np.arange(1, samples + 1) / samples
+        depth0 = _box_distance(points, self._half)
+        points = points[depth0 >= 0.0]
+        depth0 = depth0[depth0 >= 0.0]
+        x, y, yaw = _arc_poses(v, w, times)
+        dx = points[None, :, 0] - x[:, None]
+        dy = points[None, :, 1] - y[:, None]
+        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+        local = np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
+        return times, _box_distance(local, self._half), depth0
+
+
+def _arc_poses(v: float, w: float, times: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Poses (x, y, yaw) at `times` along the constant (v, w) arc from the origin."""
+    if abs(w) < 1e-9:
+        return v * times, np.zeros_like(times), np.zeros_like(times)
+    yaw = w * times
+    radius = v / w
+    return radius * np.sin(yaw), radius * (1.0 - np.cos(yaw)), yaw
+
+
+def _box_distance(points: np.ndarray, half: np.ndarray) -> np.ndarray:
+    return np.max(np.abs(points) - half, axis=-1)
+
+
+def _first_contact(
+    times: np.ndarray, depth: np.ndarray, depth0: np.ndarray, margin: float
+) -> float | None:
+    """Last time known clear before a point enters the margin (deeper than it started)."""
+    hit = (depth < np.minimum(margin, depth0)[None, :] - DEPTH_TOLERANCE).any(axis=1)
+    if not hit.any():
+        return None
+    first = int(np.argmax(hit))
+    return float(times[first - 1]) if first > 0 else 0.0

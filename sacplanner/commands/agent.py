@@ -1,0 +1,169 @@
+"""``sacplanner agent``: run the on-board robot agent against the edge.
+
+With ``--driver sim`` the robots are simulated in real time in one process on
+a shared world (one agent and one Zenoh session per robot; repeat
+``--robot-id`` for a fleet). ``--driver ros2`` drives a real robot through
+ROS 2, which comes with the ``ros2`` extra. Prints a JSON summary per robot at
+the end (metrics, final pose, collision).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import time
+from collections.abc import Callable
+from contextlib import ExitStack
+from typing import Any
+
+from common.config import AgentZenohSettings
+from robot_agent.agent import PLANNERS, AgentSettings, RobotAgent
+from robot_agent.drivers.sim import SCENARIOS, SimRobot, SimWorld
+from sim.lidar import LidarParams
+
+log = logging.getLogger(__name__)
+
+PROGRESS_INTERVAL_S = 5.0
+ROS2_MISSING = (
+    "--driver ros2 needs the ROS 2 driver, which comes from `pip install .[ros2]` "
+    "(run in a sourced ROS 2 environment)"
+)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "agent", help="run the robot agent: stream scans to the edge, apply its commands"
+    )
+    parser.add_argument(
+        "--robot-id",
+        dest="robot_ids",
+        action="append",
+        metavar="ID",
+        help="robot id (repeat for several simulated robots; default $SACP_ROBOT_ID or r1)",
+    )
+    parser.add_argument("--driver", choices=["sim", "ros2"], default="sim")
+    parser.add_argument("--scenario", choices=SCENARIOS, default="c1", help="sim world")
+    parser.add_argument(
+        "--connect",
+        action="append",
+        metavar="EP",
+        help="Zenoh endpoint of the edge or a router, e.g. tcp/10.0.0.2:7447 (repeatable)",
+    )
+    parser.add_argument(
+        "--duration", type=_positive, default=None, help="seconds to run (default: until Ctrl-C)"
+    )
+    parser.add_argument("--planner", choices=PLANNERS, help="local planner to ask the edge for")
+    parser.add_argument(
+        "--lidar-noise", type=float, default=0.0, metavar="M", help="sim LiDAR range noise std, m"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="sim noise seed")
+    parser.set_defaults(func=run)
+
+
+def _positive(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError("must be > 0")
+    return value
+
+
+def run(args: argparse.Namespace) -> int:
+    settings = _settings(args)
+    robot_ids = args.robot_ids or [settings.robot_id]
+    if args.driver == "ros2":
+        return _run_ros2(robot_ids, settings, args.duration)
+    return _run_sim(robot_ids, settings, args)
+
+
+def _settings(args: argparse.Namespace) -> AgentSettings:
+    settings = AgentSettings()
+    update: dict[str, Any] = {}
+    if args.connect:
+        update["zenoh"] = AgentZenohSettings(connect=args.connect)
+    if args.planner:
+        update["planner"] = args.planner
+    return settings.model_copy(update=update)
+
+
+def _run_ros2(robot_ids: list[str], settings: AgentSettings, duration: float | None) -> int:
+    if len(robot_ids) != 1:
+        print("error: --driver ros2 runs one robot; give one --robot-id", file=sys.stderr)
+        return 2
+    try:
+        from robot_agent.drivers import ros2  # optional: needs rclpy
+    except ImportError as err:  # ModuleNotFoundError included
+        print(f"error: {ROS2_MISSING} ({err})", file=sys.stderr)
+        return 2
+    driver = ros2.create_driver(robot_ids[0], settings)
+    try:
+        RobotAgent(robot_ids[0], driver, settings).run(duration)
+    finally:
+        driver.close()
+    return 0
+
+
+def _run_sim(robot_ids: list[str], settings: AgentSettings, args: argparse.Namespace) -> int:
+    world = SimWorld.from_scenario(
+        args.scenario,
+        robot_ids=robot_ids,
+        limits=settings.limits,
+        lidar=LidarParams(rate_hz=settings.rate_hz, range_noise_std=args.lidar_noise),
+        seed=args.seed,
+    )
+    agents = [RobotAgent(rid, world.robot(rid), settings) for rid in robot_ids]
+    with ExitStack() as stack:
+        stack.enter_context(world)
+        for agent in agents:
+            stack.enter_context(agent)
+        log.info("%d robot(s) in %s; Ctrl-C stops", len(agents), args.scenario)
+
+        def progress() -> None:
+            for agent in agents:
+                _log_progress(agent, world.robot(agent.robot_id))
+
+        _wait(args.duration, progress)
+    for agent in agents:
+        print(json.dumps(_summary(agent, world.robot(agent.robot_id))))
+    return 0
+
+
+def _wait(duration: float | None, progress: Callable[[], None]) -> None:
+    """Sleep for `duration` s (forever if None), calling `progress` now and then; Ctrl-C ends it."""
+    end = math.inf if duration is None else time.monotonic() + duration
+    try:
+        while (remaining := end - time.monotonic()) > 0:
+            time.sleep(min(PROGRESS_INTERVAL_S, remaining))
+            if time.monotonic() < end:
+                progress()
+    except KeyboardInterrupt:
+        log.info("interrupted")
+
+
+def _log_progress(agent: RobotAgent, robot: SimRobot) -> None:
+    x, y, _ = robot.pose
+    m = agent.metrics
+    log.info(
+        "robot %s: %s at (%.2f, %.2f), %d commands accepted, %d dropped, %d rejected",
+        agent.robot_id,
+        agent.state,
+        x,
+        y,
+        m.accepted,
+        m.dropped.total(),
+        m.rejected,
+    )
+
+
+def _summary(agent: RobotAgent, robot: SimRobot) -> dict[str, Any]:
+    x, y, yaw = robot.pose
+    collision = robot.collision
+    return {
+        "robot_id": agent.robot_id,
+        "final_state": agent.state,
+        "pose": [round(x, 3), round(y, 3), round(yaw, 3)],
+        "collision": None if collision is None else [round(collision.x, 3), round(collision.y, 3)],
+        **agent.metrics.summary(),
+    }

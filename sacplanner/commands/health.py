@@ -1,0 +1,107 @@
+"""``sacplanner health``: ask the edge services whether they serve; the Docker healthcheck.
+
+Prints each instance's health as one JSON line. Exit code 0 only if every asked service
+(default: costmap, waypoint and inference) answered, and every instance that answered
+says it is serving; 1 otherwise.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import zenoh
+
+from common import keys
+from common.config import AgentZenohSettings
+from common.transport import open_session_retrying
+from services.edge import SERVICE_NAMES
+
+RETRY_S = 0.1  # a service just reached may not have announced its queryable yet
+
+
+def register(sub) -> None:
+    p = sub.add_parser("health", help="query the edge services' health (exit 0 if all serve)")
+    p.add_argument(
+        "--service",
+        action="append",
+        choices=SERVICE_NAMES,
+        help="service to ask (repeatable); default: all three",
+    )
+    p.add_argument(
+        "--connect",
+        action="append",
+        metavar="EP",
+        help="edge or router endpoint (repeatable; default tcp/127.0.0.1:7447)",
+    )
+    p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for answers")
+    p.set_defaults(func=run)
+
+
+def query_health(
+    session: zenoh.Session, names: Sequence[str], timeout_s: float
+) -> dict[str, dict[str, Any]]:
+    """Health of every instance that answered, by "service/instance"; asks again until each
+    of `names` answered or `timeout_s` passed."""
+    deadline = time.monotonic() + timeout_s
+    answers: dict[str, dict[str, Any]] = {}
+    while True:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            return answers
+        for reply in session.get(keys.service_health_wildcard(), timeout=min(remaining, 1.0)):
+            if reply.ok is None:
+                continue
+            answers[_instance_of(str(reply.ok.key_expr))] = _parse(reply.ok.payload.to_bytes())
+        if set(names) <= {health.get("service") for health in answers.values()}:
+            return answers
+        time.sleep(min(RETRY_S, max(0.0, deadline - time.monotonic())))
+
+
+def _instance_of(health_key: str) -> str:
+    # {prefix}/service/{name}/{instance}/health
+    name, instance = health_key.split("/")[-3:-1]
+    return f"{name}/{instance}"
+
+
+def _parse(payload: bytes) -> dict[str, Any]:
+    try:
+        health = json.loads(payload)
+    except ValueError:
+        return {"serving": False, "error": "health reply is not JSON"}
+    return health if isinstance(health, dict) else {"serving": False, "error": "not a JSON map"}
+
+
+def verdict(names: Sequence[str], answers: dict[str, dict[str, Any]]) -> list[str]:
+    """What is wrong (empty: healthy): services that did not answer or do not serve."""
+    problems = []
+    for name in names:
+        mine = {key: h for key, h in answers.items() if key.split("/")[0] == name}
+        if not mine:
+            problems.append(f"{name}: no answer")
+        problems += [
+            f"{key}: not serving" for key, h in mine.items() if h.get("serving") is not True
+        ]
+    return problems
+
+
+def run(args) -> int:
+    names = args.service or list(SERVICE_NAMES)
+    settings = AgentZenohSettings(connect=args.connect) if args.connect else AgentZenohSettings()
+    started = time.monotonic()
+    try:
+        with open_session_retrying(settings, timeout_s=args.timeout) as session:
+            left = max(0.0, args.timeout - (time.monotonic() - started))
+            answers = query_health(session, names, left)
+    except TimeoutError as err:
+        print(f"sacplanner health: {err}", file=sys.stderr)
+        return 1
+    for key in sorted(answers):
+        print(json.dumps(answers[key], sort_keys=True))
+    problems = verdict(names, answers)
+    for problem in problems:
+        print(f"sacplanner health: {problem}", file=sys.stderr)
+    return 1 if problems else 0

@@ -1,0 +1,28 @@
+"""``sacplanner router``: a Zenoh router in this process (no zenohd needed) until stopped."""
+
+from __future__ import annotations
+
+import threading
+
+from common.config import ZenohSettings
+from common.transport import run_router
+from sacplanner.commands.serve import stop_on_signals
+
+
+def register(sub) -> None:
+    p = sub.add_parser("router", help="run a Zenoh router that robots and services connect to")
+    p.add_argument(
+        "--listen",
+        action="append",
+        metavar="EP",
+        help="endpoint to listen on (repeatable; default SACP_ZENOH__LISTEN or tcp/127.0.0.1:7447)",
+    )
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    settings = ZenohSettings(listen=args.listen) if args.listen else ZenohSettings()
+    stop = threading.Event()
+    with stop_on_signals(stop):
+        run_router(settings, stop)
+    return 0

@@ -1,0 +1,87 @@
+"""``sacplanner serve``: the edge services in this process until Ctrl-C or SIGTERM.
+
+With no options: all three services, peer mode listening on tcp/127.0.0.1:7447, multicast
+scouting off, the SAC policy as the default planner. Options override the `SACP_*`
+variables (see services.edge.EdgeSettings), which override the defaults.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from common.config import ZenohSettings
+from common.grid import MapFormatError
+from services.edge import SERVICE_NAMES, EdgeSettings, run_edge
+from services.inference.registry import PLANNER_NAMES
+
+
+def register(sub) -> None:
+    p = sub.add_parser("serve", help="run the edge services (costmap, waypoint, inference)")
+    p.add_argument(
+        "--only",
+        action="append",
+        choices=SERVICE_NAMES,
+        help="run only this service (repeatable); default: all three",
+    )
+    p.add_argument("--map", type=Path, help="static map, ROS map_server YAML (SACP_MAP_PATH)")
+    p.add_argument(
+        "--planner", choices=PLANNER_NAMES, help="default local planner (SACP_PLANNER; sac)"
+    )
+    p.add_argument("--policy", type=Path, help="SAC policy checkpoint (SACP_POLICY_PATH)")
+    p.add_argument(
+        "--listen", action="append", metavar="EP", help="Zenoh endpoint to listen on (repeatable)"
+    )
+    p.add_argument(
+        "--connect", action="append", metavar="EP", help="Zenoh endpoint to connect to (repeatable)"
+    )
+    p.add_argument("--mode", choices=["peer", "client"], help="Zenoh mode (default peer)")
+    p.add_argument("--instance", help="instance name in liveliness and health keys")
+    p.set_defaults(func=run)
+
+
+def edge_settings(args) -> EdgeSettings:
+    """Settings from the environment, with the options that were given on top."""
+    zenoh_given = {"mode": args.mode, "listen": args.listen, "connect": args.connect}
+    given = {
+        "map_path": args.map,
+        "planner": args.planner,
+        "policy_path": str(args.policy) if args.policy else None,
+        "instance": args.instance,
+    }
+    return EdgeSettings(
+        zenoh=ZenohSettings(**_present(zenoh_given)),
+        **_present(given),
+    )
+
+
+def _present(options: dict) -> dict:
+    return {name: value for name, value in options.items() if value is not None}
+
+
+@contextmanager
+def stop_on_signals(stop: threading.Event) -> Iterator[None]:
+    """SIGINT and SIGTERM set `stop` (so the process shuts down cleanly) while inside."""
+    handled = (signal.SIGINT, signal.SIGTERM)
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in handled}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def run(args) -> int:
+    stop = threading.Event()
+    try:
+        settings = edge_settings(args)
+        with stop_on_signals(stop):
+            run_edge(settings, args.only, stop)
+    except (FileNotFoundError, MapFormatError, ValueError) as err:
+        print(f"sacplanner serve: {err}", file=sys.stderr)
+        return 2
+    return 0

@@ -1,0 +1,124 @@
+"""An edge process: the three services on one Zenoh session (`sacplanner serve`), or some.
+
+Everything that can fail on bad settings (the map, the policy file) is loaded before the
+session opens, so a misconfigured edge exits with the reason instead of half serving.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import zenoh
+
+from common.grid import OccupancyGrid, load_map
+from common.transport import open_session
+from services.base import ZenohService
+from services.costmap.service import CostmapService, CostmapServiceSettings
+from services.costmap.stage import CostmapStage
+from services.inference.registry import make_planner
+from services.inference.service import InferenceService, InferenceServiceSettings
+from services.inference.stage import InferenceStage
+from services.waypoint.service import WaypointService, WaypointServiceSettings
+from services.waypoint.stage import WaypointStage
+
+log = logging.getLogger(__name__)
+
+SERVICE_NAMES = ("costmap", "waypoint", "inference")
+
+
+class EdgeSettings(CostmapServiceSettings, WaypointServiceSettings, InferenceServiceSettings):
+    """Settings of an edge process: the union of its services' (`SACP_*`), one Zenoh session."""
+
+
+def _costmap_stage(settings: EdgeSettings, static_map: OccupancyGrid | None) -> CostmapStage:
+    return CostmapStage(settings.costmap, static_map)
+
+
+def _waypoint_stage(settings: EdgeSettings, static_map: OccupancyGrid | None) -> WaypointStage:
+    # Trace times are the edge's wall clock, like the other stages'.
+    return WaypointStage(static_map, settings.stage_params(), clock=time.time)
+
+
+def _inference_stage(settings: EdgeSettings, _static_map: OccupancyGrid | None) -> InferenceStage:
+    planners = {
+        name: make_planner(name, settings.policy_path, settings.limits)
+        for name in settings.planner_names()
+    }
+    return InferenceStage(planners, settings.planner)
+
+
+_STAGE_FACTORIES: dict[str, Callable[[EdgeSettings, OccupancyGrid | None], Any]] = {
+    "costmap": _costmap_stage,
+    "waypoint": _waypoint_stage,
+    "inference": _inference_stage,
+}
+_SERVICE_CLASSES: dict[str, type[ZenohService]] = {
+    "costmap": CostmapService,
+    "waypoint": WaypointService,
+    "inference": InferenceService,
+}
+
+
+def selected_services(only: Sequence[str] | None) -> list[str]:
+    """The services to run, in pipeline order; ValueError for an unknown name."""
+    if not only:
+        return list(SERVICE_NAMES)
+    unknown = sorted(set(only) - set(SERVICE_NAMES))
+    if unknown:
+        raise ValueError(f"unknown service(s) {unknown}, choose from {', '.join(SERVICE_NAMES)}")
+    return [name for name in SERVICE_NAMES if name in only]
+
+
+def make_stages(settings: EdgeSettings, names: Sequence[str]) -> dict[str, Any]:
+    """The stage of each named service; loads the static map once if a service needs it."""
+    needs_map = settings.map_path is not None and {"costmap", "waypoint"} & set(names)
+    static_map = load_map(settings.map_path) if needs_map else None
+    return {name: _STAGE_FACTORIES[name](settings, static_map) for name in names}
+
+
+def start_services(
+    session: zenoh.Session, settings: EdgeSettings, stages: dict[str, Any]
+) -> list[ZenohService]:
+    """Start a service around each stage; on a failure, those already started are closed."""
+    started: list[ZenohService] = []
+    try:
+        for name, stage in stages.items():
+            started.append(_SERVICE_CLASSES[name](session, stage, settings).start())
+    except BaseException:
+        close_services(started)
+        raise
+    return started
+
+
+def close_services(services: Sequence[ZenohService]) -> None:
+    for service in reversed(services):
+        service.close()
+
+
+def run_edge(
+    settings: EdgeSettings,
+    only: Sequence[str] | None = None,
+    stop: threading.Event | None = None,
+    ready: threading.Event | None = None,
+) -> None:
+    """Serve until `stop` is set (forever if None); `ready` is set once every service serves."""
+    names = selected_services(only)
+    stages = make_stages(settings, names)
+    with open_session(settings.zenoh) as session:
+        services = start_services(session, settings, stages)
+        try:
+            log.info(
+                "edge serving %s on %s (%s mode)",
+                ", ".join(names),
+                settings.zenoh.listen or settings.zenoh.connect,
+                settings.zenoh.mode,
+            )
+            if ready is not None:
+                ready.set()
+            (stop or threading.Event()).wait()
+        finally:
+            close_services(services)

@@ -1,0 +1,45 @@
+"""Local planners by name: what the inference service and the CLI build from a setting."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from services.inference.planners.base import LocalPlanner
+from sim.kinematics import DriveLimits
+
+PLANNER_NAMES = ("sac", "dwa", "sp")
+
+
+def make_planner(
+    name: str, policy_path: str | Path | None = None, limits: DriveLimits | None = None
+) -> LocalPlanner:
+    """The planner called `name`: "sac" (the shipped policy), "dwa" or "sp" (shortest path).
+
+    `policy_path` is for "sac" only (default: the shipped models/sacplanner-drq.pt); the
+    policy's own action scale bounds its commands, so `limits` applies to dwa and sp.
+    """
+    if name == "sac":
+        return _sac_planner(policy_path)
+    if name == "dwa":
+        from services.inference.planners.dwa import DWAPlanner
+
+        return DWAPlanner(limits)
+    if name == "sp":
+        from services.inference.planners.shortest_path import ShortestPathPlanner
+
+        return ShortestPathPlanner(limits)
+    raise ValueError(f"unknown planner {name!r}, choose one of {', '.join(PLANNER_NAMES)}")
+
+
+def _sac_planner(policy_path: str | Path | None) -> LocalPlanner:
+    # Imported here: torch is only loaded by deployments that serve the policy.
+    from services.inference.planners.sac import DEFAULT_POLICY, SACPlanner
+
+    path = Path(policy_path) if policy_path is not None else DEFAULT_POLICY
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"SAC policy checkpoint not found: {path}. Train one with "
+            f"`sacplanner train --out runs/drq` and copy runs/drq/policy.pt to {DEFAULT_POLICY}, "
+            "pass --policy PATH (SACP_POLICY_PATH), or serve --planner dwa|sp."
+        )
+    return SACPlanner(path)

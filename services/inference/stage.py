@@ -1,0 +1,123 @@
+"""The inference stage: (costmap, waypoint) pairs -> velocity commands, no network in it.
+
+Each robot drives with the planner it chose (the stage's default until it chooses). A batch
+of pairs is grouped by planner and each planner's ``plan_batch`` runs once, so the SAC policy
+does one forward pass for every robot that uses it.
+
+A robot whose goal is reached, or whose global plan failed, gets a zero command without
+consulting any planner; its ``planner`` field says why (``STOP_GOAL_REACHED``,
+``STOP_NO_PLAN``) so the robot agent and operators can tell a stop from a planned halt.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+
+from common.costmap import CostmapGrid
+from common.messages import Costmap, TraceEntry, VelocityCommand, Waypoint
+from services.inference.planners.base import LocalPlanner, PlannerInput, PlannerOutput
+
+STAGE_NAME = "inference"
+STOP_GOAL_REACHED = "stop:goal_reached"
+STOP_NO_PLAN = "stop:no_plan"
+
+Pair = tuple[Costmap, Waypoint]
+
+
+def planner_input(costmap: Costmap, waypoint: Waypoint) -> PlannerInput:
+    """What a local planner sees for one robot's tick, from its costmap and waypoint messages."""
+    if (costmap.robot_id, costmap.seq) != (waypoint.robot_id, waypoint.seq):
+        raise ValueError(
+            f"costmap {costmap.robot_id}#{costmap.seq} paired with "
+            f"waypoint {waypoint.robot_id}#{waypoint.seq}"
+        )
+    grid = CostmapGrid(costmap.data, costmap.resolution, costmap.origin_x, costmap.origin_y)
+    return PlannerInput(
+        costmap=grid,
+        x=costmap.robot_x,
+        y=costmap.robot_y,
+        yaw=costmap.robot_yaw,
+        v=costmap.robot_v,
+        w=costmap.robot_w,
+        waypoint=(waypoint.x, waypoint.y),
+        path=waypoint.path,
+        goal=(waypoint.goal_x, waypoint.goal_y),
+    )
+
+
+def stop_reason(waypoint: Waypoint) -> str | None:
+    """Why this tick gets a zero command instead of a planned one (None: plan it)."""
+    if waypoint.goal_reached:
+        return STOP_GOAL_REACHED
+    if not waypoint.plan_ok:
+        return STOP_NO_PLAN
+    return None
+
+
+class InferenceStage:
+    """Per-robot planner choice and batched planning over a set of named local planners."""
+
+    def __init__(
+        self,
+        planners: dict[str, LocalPlanner],
+        default: str,
+        clock: Callable[[], float] = time.time,
+    ):
+        if default not in planners:
+            raise ValueError(f"default planner {default!r} is not one of {sorted(planners)}")
+        self.planners = dict(planners)
+        self.default = default
+        self._clock = clock  # wall clock of the edge host, for trace entries
+        self._choice: dict[str, str] = {}
+
+    def set_planner(self, robot_id: str, name: str) -> None:
+        """Plan this robot's next ticks with planner `name`; ValueError if none is loaded so."""
+        if name not in self.planners:
+            raise ValueError(f"unknown planner {name!r}: this service has {sorted(self.planners)}")
+        self._choice[robot_id] = name
+
+    def planner_of(self, robot_id: str) -> str:
+        return self._choice.get(robot_id, self.default)
+
+    def forget(self, robot_id: str) -> None:
+        """Drop a robot's planner choice (robot gone); it gets the default if it returns."""
+        self._choice.pop(robot_id, None)
+
+    def plan(self, costmap: Costmap, waypoint: Waypoint) -> VelocityCommand:
+        return self.plan_batch([(costmap, waypoint)])[0]
+
+    def plan_batch(self, pairs: Sequence[Pair]) -> list[VelocityCommand]:
+        """One command per pair, in order; each planner's plan_batch is called at most once."""
+        t_in = self._clock()
+        outputs: list[tuple[str, PlannerOutput] | None] = [None] * len(pairs)
+        grouped: dict[str, list[int]] = {}
+        for i, (_, waypoint) in enumerate(pairs):
+            reason = stop_reason(waypoint)
+            if reason is None:
+                grouped.setdefault(self.planner_of(waypoint.robot_id), []).append(i)
+            else:
+                outputs[i] = (reason, PlannerOutput(0.0, 0.0))
+        for name, indices in grouped.items():
+            inputs = [planner_input(*pairs[i]) for i in indices]
+            planned = self.planners[name].plan_batch(inputs)
+            for i, output in zip(indices, planned, strict=True):
+                outputs[i] = (name, output)
+        t_out = self._clock()
+        trace = TraceEntry(stage=STAGE_NAME, t_in=t_in, t_out=t_out)
+        return [
+            _command(waypoint, name, output, trace)
+            for (_, waypoint), (name, output) in zip(pairs, outputs, strict=True)
+        ]
+
+
+def _command(
+    waypoint: Waypoint, planner: str, output: PlannerOutput, trace: TraceEntry
+) -> VelocityCommand:
+    return VelocityCommand(
+        **waypoint.derived_header(trace),
+        v=output.v,
+        w=output.w,
+        planner=planner,
+        lost_sight=output.lost_sight,
+    )

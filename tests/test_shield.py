@@ -1,0 +1,135 @@
+"""The safety shield: commands checked against the raw scan, slowed or stopped near obstacles."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from common.messages import LaserScan
+from robot_agent.shield import SafetyShield, scan_points
+from sim.kinematics import DriveLimits
+from sim.lidar import LidarParams
+from sim.world import Footprint
+
+FOOTPRINT = Footprint(length=0.42, width=0.33)
+LIMITS = DriveLimits()
+PARAMS = LidarParams()
+ANGLES = PARAMS.angle_min + PARAMS.angle_increment * np.arange(PARAMS.beams)
+
+
+def scan(ranges: np.ndarray, **fields) -> LaserScan:
+    geometry = {
+        "angle_min": PARAMS.angle_min,
+        "angle_max": PARAMS.angle_max,
+        "angle_increment": PARAMS.angle_increment,
+        "range_min": PARAMS.range_min,
+        "range_max": PARAMS.range_max,
+    }
+    return LaserScan(
+        robot_id="r1",
+        seq=0,
+        stamp=0.0,
+        ranges=np.asarray(ranges, np.float32),
+        **(geometry | fields),
+    )
+
+
+def wall_ranges(x_wall: float) -> np.ndarray:
+    """Ranges to the infinite wall x = x_wall (robot frame); inf where a beam misses it."""
+    with np.errstate(divide="ignore"):
+        r = x_wall / np.cos(ANGLES)
+    return np.where((r > 0) & (r <= PARAMS.range_max), r, np.inf)
+
+
+def shield_seeing(ranges: np.ndarray, **scan_fields) -> SafetyShield:
+    shield = SafetyShield(FOOTPRINT, LIMITS, horizon_s=1.0, slow_margin=0.05, stop_margin=0.02)
+    shield.set_scan(scan(ranges, **scan_fields))
+    return shield
+
+
+def test_full_speed_towards_a_wall_half_a_metre_ahead_is_slowed_to_a_one_second_horizon():
+    shield = shield_seeing(wall_ranges(0.5))
+    v, w, state = shield.filter(0.5, 0.0)
+    assert state == "shield_slow"
+    # The slow zone's front (0.21 + 0.05 m) meets the wall after 0.24 m: 0.24 m/s keeps 1 s.
+    assert v == pytest.approx(0.24, abs=0.02)
+    assert w == 0.0
+    assert shield.filter(v, w) == (v, w, "clear")  # the slowed command keeps the horizon
+
+
+def test_full_speed_towards_a_wall_nearer_than_braking_allows_is_stopped():
+    v, w, state = shield_seeing(wall_ranges(0.3)).filter(0.5, 0.0)
+    assert (v, w, state) == (0.0, 0.0, "shield_stop")
+
+
+def test_the_same_command_with_the_wall_behind_is_untouched():
+    shield = shield_seeing(wall_ranges(-0.5))
+    assert shield.filter(0.5, 0.0) == (0.5, 0.0, "clear")
+    assert shield.filter(0.5, 0.6) == (0.5, 0.6, "clear")
+
+
+def test_reversing_is_checked_against_the_rear():
+    wall_ahead = shield_seeing(wall_ranges(0.3))
+    assert wall_ahead.filter(-0.3, 0.0) == (-0.3, 0.0, "clear")
+    wall_behind = shield_seeing(wall_ranges(-0.3))
+    assert wall_behind.filter(-0.3, 0.0)[2] in ("shield_slow", "shield_stop")
+
+
+def test_rotation_in_place_is_allowed_when_the_turning_footprint_stays_clear():
+    # 0.35 m is beyond the corners' reach while turning (0.30 m), but too near to drive on.
+    clear_turn = shield_seeing(wall_ranges(0.35))
+    assert clear_turn.filter(0.0, 1.0) == (0.0, 1.0, "clear")
+    assert clear_turn.filter(0.5, 1.0) == (0.0, 1.0, "shield_stop")
+    # At 0.30 m the turning corners reach the slow zone: the turn goes on, slowed.
+    v, w, state = shield_seeing(wall_ranges(0.3)).filter(0.5, 1.0)
+    assert (v, state) == (0.0, "shield_stop") and 0.0 < w < 1.0
+    # At 0.27 m the corners would sweep into the wall: no rotation either.
+    blocked_turn = shield_seeing(wall_ranges(0.27))
+    assert blocked_turn.filter(0.5, 1.0) == (0.0, 0.0, "shield_stop")
+    assert blocked_turn.filter(0.0, 1.0) == (0.0, 0.0, "shield_stop")
+
+
+def test_nan_and_inf_are_no_obstacles_but_do_not_hide_real_returns():
+    blank = np.full(PARAMS.beams, np.nan)
+    blank[::3] = np.inf
+    blank[1::3] = -np.inf
+    assert shield_seeing(blank).filter(0.5, 0.0) == (0.5, 0.0, "clear")
+    holes = wall_ranges(0.3)
+    holes[::2] = np.nan
+    assert shield_seeing(holes).filter(0.5, 0.0)[2] == "shield_stop"
+
+
+def test_returns_outside_the_valid_range_are_ignored():
+    # A sensor that reports 0.3 m although it cannot measure below 0.4 m.
+    too_close = shield_seeing(wall_ranges(0.3), range_min=0.4)
+    assert too_close.filter(0.5, 0.0) == (0.5, 0.0, "clear")
+
+
+def test_scan_points_are_placed_by_the_sensor_pose_and_filtered():
+    ranges = np.full(PARAMS.beams, np.nan)
+    straight_ahead = int(np.argmin(np.abs(ANGLES)))
+    ranges[straight_ahead] = 1.0
+    ranges[straight_ahead + 1] = 0.01  # below range_min
+    points = scan_points(scan(ranges, sensor_x=0.1, sensor_yaw=math.pi))
+    assert points.shape == (1, 2)
+    assert points[0] == pytest.approx([0.1 - 1.0, 0.0], abs=1e-6)
+
+
+def test_the_scan_is_moved_with_the_robot_between_scans():
+    shield = SafetyShield(FOOTPRINT, LIMITS)
+    shield.set_scan(scan(wall_ranges(1.0)), pose=(2.0, 1.0, 0.0))
+    assert shield.filter(0.5, 0.0, pose=(2.0, 1.0, 0.0))[2] == "clear"
+    assert shield.filter(0.5, 0.0, pose=(2.5, 1.0, 0.0))[2] == "shield_slow"
+
+
+def test_without_a_scan_the_shield_stops_any_motion():
+    shield = SafetyShield(FOOTPRINT, LIMITS)
+    assert shield.filter(0.2, 0.0) == (0.0, 0.0, "shield_stop")
+    assert shield.filter(0.0, 0.0) == (0.0, 0.0, "clear")
+
+
+def test_margins_must_be_ordered():
+    with pytest.raises(ValueError, match="stop_margin <= slow_margin"):
+        SafetyShield(FOOTPRINT, LIMITS, slow_margin=0.01, stop_margin=0.05)

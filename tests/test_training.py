@@ -1,0 +1,163 @@
+"""Training: augmentation, EMA targets, checkpoints, resume, and a short run that learns."""
+
+from __future__ import annotations
+
+import csv
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from services.inference.policy import NetworkConfig, SACPolicy, policy_blob
+from training.agent import AgentConfig, SACAgent
+from training.augment import random_shift
+from training.evaluate import env_params_for, policy_actor, run_episodes, wilson_interval
+from training.presets import preset
+from training.replay import NStepAccumulator
+from training.train import Trainer
+
+TINY_NET = NetworkConfig(obs_shape=(2, 32, 32), conv_strides=(2, 2, 1, 1), hidden_dim=64,
+                         mlp_layers=2)
+
+
+def _batch(b=8):
+    g = torch.Generator().manual_seed(0)
+    return {"obs": torch.randint(0, 255, (b, 2, 32, 32), dtype=torch.uint8, generator=g),
+            "next_obs": torch.randint(0, 255, (b, 2, 32, 32), dtype=torch.uint8, generator=g),
+            "action": torch.rand(b, 2, generator=g) * 0.4 - 0.2, "reward": torch.randn(b, generator=g),
+            "not_done": torch.ones(b), "discount": torch.full((b,), 0.99)}
+
+
+def test_random_shift_moves_content_and_keeps_shape():
+    img = torch.zeros(64, 2, 32, 32, dtype=torch.uint8)
+    img[:, :, 16, 16] = 255
+    out = random_shift(img, pad=4, generator=torch.Generator().manual_seed(1))
+    assert out.shape == img.shape and out.dtype == img.dtype
+    pos = [tuple(torch.nonzero(o[0])[0].tolist()) for o in out]
+    assert all(abs(r - 16) <= 4 and abs(c - 16) <= 4 for r, c in pos)
+    assert len(set(pos)) > 10  # each image gets its own shift
+    # Replicate padding: a constant image stays constant after any shift.
+    flat = torch.full((4, 2, 32, 32), 7, dtype=torch.uint8)
+    assert torch.equal(random_shift(flat, 4), flat)
+
+
+def test_target_update_follows_ema():
+    agent = SACAgent(AgentConfig(network=TINY_NET, tau=0.01))
+    with torch.no_grad():
+        for p in agent.critic.parameters():
+            p.add_(1.0)
+    before = [p.clone() for p in agent.critic_target.parameters()]
+    online = [p.clone() for p in agent.critic.parameters()]
+    agent.soft_update()
+    for b, o, t in zip(before, online, agent.critic_target.parameters(), strict=True):
+        assert torch.allclose(t, 0.99 * b + 0.01 * o, atol=1e-6)
+
+
+def test_targets_update_every_second_step():
+    agent = SACAgent(AgentConfig(network=TINY_NET, target_update_every=2))
+    snapshot = [p.clone() for p in agent.critic_target.parameters()]
+    agent.update(_batch())  # update 0: targets move
+    moved = [p.clone() for p in agent.critic_target.parameters()]
+    assert any(not torch.equal(a, b) for a, b in zip(snapshot, moved, strict=True))
+    agent.update(_batch())  # update 1: targets stay
+    assert all(torch.equal(a, b) for a, b in
+               zip(moved, agent.critic_target.parameters(), strict=True))
+
+
+def test_nstep_returns_and_bootstrapping():
+    acc = NStepAccumulator(3, 0.5)
+    assert acc.push("s0", 0, 1.0, "s1", False, False) == []
+    assert acc.push("s1", 1, 2.0, "s2", False, False) == []
+    (t,) = acc.push("s2", 2, 4.0, "s3", False, False)
+    assert t[0] == "s0" and t[2] == pytest.approx(1 + 0.5 * 2 + 0.25 * 4) and t[3] == "s3"
+    assert t[4] == 1.0 and t[5] == pytest.approx(0.125)
+    out = acc.push("s3", 3, 8.0, "s4", True, False)  # terminal: flush with not_done 0
+    assert [o[0] for o in out] == ["s1", "s2", "s3"]
+    assert all(o[4] == 0.0 for o in out) and out[-1][2] == 8.0 and out[-1][5] == 0.5
+
+
+def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
+    agent = SACAgent(AgentConfig(network=TINY_NET))
+    for _ in range(3):
+        agent.update(_batch())
+    path = tmp_path / "policy.pt"
+    torch.save(policy_blob(agent.policy_network(), {"state": {}}), path)
+    policy = SACPolicy.load(path, "cpu")
+    obs = _batch(16)["obs"].numpy()
+    expected = agent.act(obs, sample=False)
+    np.testing.assert_allclose(policy.act(obs), expected, atol=1e-6)
+    assert policy.act(obs[0]).shape == (2,)
+    with pytest.raises(ValueError, match="state shape"):
+        policy.act(np.zeros((1, 2, 16, 16), np.uint8))
+    restored = SACAgent(AgentConfig(network=TINY_NET), seed=5)
+    restored.load_state_dict(agent.state_dict())
+    np.testing.assert_allclose(restored.act(obs, sample=False), expected, atol=1e-6)
+    assert restored.updates == agent.updates
+
+
+def test_wilson_interval_known_values():
+    lo, hi = wilson_interval(99, 100)
+    assert lo == pytest.approx(0.9455, abs=1e-3) and hi == pytest.approx(0.9982, abs=1e-3)
+    assert wilson_interval(0, 10)[0] == 0.0
+
+
+def _tiny_config(episodes, **kw):
+    cfg = preset("edge-cpu")
+    agent = replace(cfg.agent, network=TINY_NET, bc_decay_updates=400)
+    env = cfg.env.model_copy(update={"family": "open"})
+    return replace(cfg, agent=agent, env=env, episodes=episodes, num_envs=2, batch_size=32,
+                   capacity=20000, threads=1, **kw)
+
+
+@pytest.mark.timeout(300)
+def test_short_training_run_beats_random_policy(tmp_path):
+    cfg = _tiny_config(60, demo_episodes=30, bc_pretrain_updates=300, random_episodes=2)
+    trainer = Trainer(cfg, tmp_path / "run", seed=3)
+    trainer.run()
+    params = env_params_for(trainer.meta()).model_copy(update={"family": "open"})
+    policy = SACPolicy.load(tmp_path / "run" / "policy.pt", "cpu")
+    trained = run_episodes(policy_actor(policy), 30, seed=11, params=params, num_envs=6)
+    rng = np.random.default_rng(0)
+    low, high = np.array([-0.3, -1.2]), np.array([0.5, 1.2])
+    random = run_episodes(lambda envs, obs: rng.uniform(low, high, (len(envs), 2)), 30, seed=11,
+                          params=params, num_envs=6)
+    success = lambda rs: np.mean([r["outcome"] == "goal" for r in rs])  # noqa: E731
+    assert success(trained) >= success(random) + 0.3
+    assert (tmp_path / "run" / "learning_curve.png").stat().st_size > 1000
+
+
+@pytest.mark.timeout(300)
+def test_killed_run_resumes_at_its_checkpoint(tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "sacplanner.cli", "train", "--preset", "smoke",
+           "--episodes", "24", "--seed", "2", "--out", str(out), "--family", "open",
+           "--checkpoint-every", "1"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 200
+    ckpt = out / "checkpoint.pt"
+    while time.monotonic() < deadline and proc.poll() is None:
+        if ckpt.exists():
+            state = torch.load(ckpt, weights_only=False)
+            if state["episodes"] >= 8:
+                break
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(10)
+    state = torch.load(ckpt, weights_only=False)
+    assert 0 < state["episodes"] < 24
+    done = subprocess.run(cmd + ["--resume"], capture_output=True, text=True,
+                          timeout=250)
+    assert done.returncode == 0, done.stderr[-2000:]
+    with open(out / "metrics.csv", newline="") as f:
+        episodes = [int(r["episode"]) for r in csv.DictReader(f)]
+    assert episodes == list(range(1, 25))  # no gap, no repeat across the kill
+    final = torch.load(ckpt, weights_only=False)
+    assert final["episodes"] == 24
+    assert final["agent"]["updates"] >= state["agent"]["updates"]
+    assert final["env_steps"] > state["env_steps"]
