@@ -14,8 +14,9 @@ Three activities, each on its own thread:
   and publishes Status and, re-sent every `goal_period_s`, the goal and the
   planner choice (the edge replans only on a new goal_id).
 
-Everything published from the control thread uses congestion control DROP so
-a congested link can never block the watchdog; what is dropped is re-sent.
+Every publisher uses congestion control DROP: a congested link must never block
+the watchdog or hold back the next scan. A dropped scan is replaced 0.2 s later;
+Status, goal and planner choice are re-sent anyway.
 """
 
 from __future__ import annotations

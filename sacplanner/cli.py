@@ -17,6 +17,12 @@ COMMAND_MODULES = (
     "train",
     "evaluate",
     "bench",
+    "scenarios",
+    "serve",
+    "router",
+    "goal",
+    "health",
+    "agent",
 )
 
 

@@ -16,6 +16,7 @@ from training.env import PolarNavEnv
 
 def expert_action(env: PolarNavEnv, planner: ShortestPathPlanner) -> np.ndarray:
     r = env.robot
-    out = planner.plan(PlannerInput(env.last_costmap, r.x, r.y, r.yaw, r.v, r.w,
-                                    env.episode.waypoint))
+    out = planner.plan(
+        PlannerInput(env.last_costmap, r.x, r.y, r.yaw, r.v, r.w, env.episode.waypoint)
+    )
     return np.array([out.v, out.w], np.float32)

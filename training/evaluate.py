@@ -50,10 +50,15 @@ def env_params_for(meta: dict | None, split: str = "eval") -> EnvParams:
     return params
 
 
-def run_episodes(act: Callable[[list[PolarNavEnv], np.ndarray], np.ndarray], episodes: int,
-                 seed: int, params: EnvParams, num_envs: int = 8,
-                 family: str | None = None, progress: Callable[[int], None] | None = None
-                 ) -> list[dict]:
+def run_episodes(
+    act: Callable[[list[PolarNavEnv], np.ndarray], np.ndarray],
+    episodes: int,
+    seed: int,
+    params: EnvParams,
+    num_envs: int = 8,
+    family: str | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> list[dict]:
     """Run ``episodes`` episodes in lock-step environments; ``act(envs, obs_batch)``."""
     num_envs = max(1, min(num_envs, episodes))
     envs = [PolarNavEnv(params) for _ in range(num_envs)]
@@ -74,9 +79,15 @@ def run_episodes(act: Callable[[list[PolarNavEnv], np.ndarray], np.ndarray], epi
             returns[i] += r
             obs[i] = o
             if term or trunc:
-                results.append({"index": env.episode.seed[2], "family": info["family"],
-                                "outcome": info["outcome"], "return": returns[i],
-                                "steps": env.steps})
+                results.append(
+                    {
+                        "index": env.episode.seed[2],
+                        "family": info["family"],
+                        "outcome": info["outcome"],
+                        "return": returns[i],
+                        "steps": env.steps,
+                    }
+                )
                 returns[i] = 0.0
                 if progress:
                     progress(len(results))
@@ -93,7 +104,8 @@ def report(results: list[dict], seed: int, split: str = "eval") -> dict:
     for r in results:
         by_family[r["family"]].append(r["outcome"])
     return {
-        "split": split, "seed": seed,
+        "split": split,
+        "seed": seed,
         "overall": rates([r["outcome"] for r in results]),
         "mean_return": float(np.mean([r["return"] for r in results])) if results else 0.0,
         "mean_steps": float(np.mean([r["steps"] for r in results])) if results else 0.0,

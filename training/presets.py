@@ -43,37 +43,66 @@ class TrainConfig:
 
 
 def _paper() -> TrainConfig:
-    net = NetworkConfig(obs_shape=(2, 68, 116), conv_strides=(1, 1, 1, 1), hidden_dim=1024, mlp_layers=4)
+    net = NetworkConfig(
+        obs_shape=(2, 68, 116), conv_strides=(1, 1, 1, 1), hidden_dim=1024, mlp_layers=4
+    )
     env = EnvParams(state=StateParams(n_range=116, n_angle=68))
-    return TrainConfig(agent=AgentConfig(algo="drq", network=net, pad=4, k_aug=2, m_aug=2),
-                       env=env)
+    return TrainConfig(agent=AgentConfig(algo="drq", network=net, pad=4, k_aug=2, m_aug=2), env=env)
 
 
 def _edge_cpu() -> TrainConfig:
-    net = NetworkConfig(obs_shape=(2, 32, 32), conv_strides=(2, 2, 1, 1), hidden_dim=256, mlp_layers=3)
-    agent = AgentConfig(algo="drq", network=net, pad=2, k_aug=2, m_aug=1, alpha_min=0.02,
-                        bc_weight=2.0, bc_decay_updates=30000)
-    return TrainConfig(agent=agent, env=EnvParams(), num_envs=4, updates_per_step=1.0,
-                       n_step=3, demo_episodes=400, bc_pretrain_updates=3000)
+    net = NetworkConfig(
+        obs_shape=(2, 32, 32), conv_strides=(2, 2, 1, 1), hidden_dim=256, mlp_layers=3
+    )
+    agent = AgentConfig(
+        algo="drq",
+        network=net,
+        pad=2,
+        k_aug=2,
+        m_aug=1,
+        alpha_min=0.02,
+        bc_weight=2.0,
+        bc_decay_updates=30000,
+    )
+    return TrainConfig(
+        agent=agent,
+        env=EnvParams(),
+        num_envs=4,
+        updates_per_step=1.0,
+        n_step=3,
+        demo_episodes=400,
+        bc_pretrain_updates=3000,
+    )
 
 
 def _edge_cpu_pure() -> TrainConfig:
     cfg = _edge_cpu()
-    return replace(cfg, agent=replace(cfg.agent, alpha_min=0.0, bc_weight=0.0), n_step=1,
-                   demo_episodes=0, bc_pretrain_updates=0)
+    return replace(
+        cfg,
+        agent=replace(cfg.agent, alpha_min=0.0, bc_weight=0.0),
+        n_step=1,
+        demo_episodes=0,
+        bc_pretrain_updates=0,
+    )
 
 
 def _smoke() -> TrainConfig:
     """A tiny network and budget: for tests and a quick look, not for a policy to ship."""
     cfg = _edge_cpu()
     net = replace(cfg.agent.network, hidden_dim=64, mlp_layers=2)
-    return replace(cfg, agent=replace(cfg.agent, network=net, bc_decay_updates=400),
-                   num_envs=2, batch_size=32, capacity=20000, demo_episodes=4,
-                   bc_pretrain_updates=50, threads=1)
+    return replace(
+        cfg,
+        agent=replace(cfg.agent, network=net, bc_decay_updates=400),
+        num_envs=2,
+        batch_size=32,
+        capacity=20000,
+        demo_episodes=4,
+        bc_pretrain_updates=50,
+        threads=1,
+    )
 
 
-PRESETS = {"paper": _paper, "edge-cpu": _edge_cpu, "edge-cpu-pure": _edge_cpu_pure,
-           "smoke": _smoke}
+PRESETS = {"paper": _paper, "edge-cpu": _edge_cpu, "edge-cpu-pure": _edge_cpu_pure, "smoke": _smoke}
 
 
 def preset(name: str) -> TrainConfig:

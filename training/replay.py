@@ -17,13 +17,24 @@ FIELDS = ("obs", "next_obs", "action", "reward", "not_done", "discount")
 
 
 class ReplayBuffer:
-    def __init__(self, capacity: int, obs_shape: tuple[int, ...], directory: Path | None = None,
-                 obs_dtype=np.uint8):
+    def __init__(
+        self,
+        capacity: int,
+        obs_shape: tuple[int, ...],
+        directory: Path | None = None,
+        obs_dtype=np.uint8,
+    ):
         self.capacity = int(capacity)
         self.size = 0
         self.ptr = 0
-        shapes = {"obs": obs_shape, "next_obs": obs_shape, "action": (2,), "reward": (),
-                  "not_done": (), "discount": ()}
+        shapes = {
+            "obs": obs_shape,
+            "next_obs": obs_shape,
+            "action": (2,),
+            "reward": (),
+            "not_done": (),
+            "discount": (),
+        }
         dtypes = {"obs": obs_dtype, "next_obs": obs_dtype}
         self.arrays: dict[str, np.ndarray] = {}
         for name in FIELDS:
@@ -52,11 +63,14 @@ class ReplayBuffer:
         self.ptr = (self.ptr + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
-    def sample(self, batch_size: int, rng: np.random.Generator,
-               device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
+    def sample(
+        self, batch_size: int, rng: np.random.Generator, device: torch.device | str = "cpu"
+    ) -> dict[str, torch.Tensor]:
         idx = np.sort(rng.integers(0, self.size, batch_size))  # sorted: friendlier to mmap
-        return {k: torch.as_tensor(np.ascontiguousarray(v[idx]), device=device)
-                for k, v in self.arrays.items()}
+        return {
+            k: torch.as_tensor(np.ascontiguousarray(v[idx]), device=device)
+            for k, v in self.arrays.items()
+        }
 
     def flush(self) -> None:
         for v in self.arrays.values():
@@ -98,10 +112,10 @@ class NStepAccumulator:
     def _emit(self, next_obs, terminated: bool):
         ret = 0.0
         for i, (_, _, r) in enumerate(self.pending):
-            ret += (self.gamma ** i) * r
+            ret += (self.gamma**i) * r
         obs, action, _ = self.pending[0]
         k = len(self.pending)
-        return (obs, action, ret, next_obs, 0.0 if terminated else 1.0, self.gamma ** k)
+        return (obs, action, ret, next_obs, 0.0 if terminated else 1.0, self.gamma**k)
 
     def clear(self) -> None:
         self.pending.clear()

@@ -25,9 +25,22 @@ from training.replay import NStepAccumulator, ReplayBuffer
 
 log = logging.getLogger(__name__)
 
-CSV_FIELDS = ("episode", "env_steps", "updates", "wall_s", "family", "outcome", "return",
-              "length", "success_100", "collision_100", "alpha", "critic_loss", "updates_per_s",
-              "phase")
+CSV_FIELDS = (
+    "episode",
+    "env_steps",
+    "updates",
+    "wall_s",
+    "family",
+    "outcome",
+    "return",
+    "length",
+    "success_100",
+    "collision_100",
+    "alpha",
+    "critic_loss",
+    "updates_per_s",
+    "phase",
+)
 
 
 def atomic_save(obj, path: Path) -> None:
@@ -41,8 +54,7 @@ def atomic_save(obj, path: Path) -> None:
 
 
 class Trainer:
-    def __init__(self, cfg: TrainConfig, out: Path, seed: int, device: str = "cpu",
-                 progress=None):
+    def __init__(self, cfg: TrainConfig, out: Path, seed: int, device: str = "cpu", progress=None):
         self.cfg, self.out, self.seed = cfg, Path(out), int(seed)
         self.device = torch.device(device)
         if self.device.type == "cpu":
@@ -83,12 +95,18 @@ class Trainer:
 
     def save_checkpoint(self) -> None:
         state = {
-            "agent": self.agent.state_dict(), "replay": self.replay.state(),
-            "demos": self.demos.state(), "episodes": self.episodes, "env_steps": self.env_steps,
-            "wall_s": self.wall_s, "recent": self.recent, "phase": self.phase,
+            "agent": self.agent.state_dict(),
+            "replay": self.replay.state(),
+            "demos": self.demos.state(),
+            "episodes": self.episodes,
+            "env_steps": self.env_steps,
+            "wall_s": self.wall_s,
+            "recent": self.recent,
+            "phase": self.phase,
             "rng": pickle.dumps(self.rng.bit_generator.state),
             "env_index": [env._index for env in self.envs],
-            "torch_rng": torch.get_rng_state(), "csv_rows": self._csv_rows,
+            "torch_rng": torch.get_rng_state(),
+            "csv_rows": self._csv_rows,
         }
         atomic_save(state, self.ckpt_path)
         atomic_save(policy_blob(self.agent.policy_network(), self.meta()), self.out / "policy.pt")
@@ -111,11 +129,17 @@ class Trainer:
         return True
 
     def meta(self) -> dict:
-        return {"episodes": self.episodes, "env_steps": self.env_steps,
-                "updates": self.agent.updates, "wall_s": round(self.wall_s, 1),
-                "seed": self.seed, "algo": self.cfg.agent.algo,
-                "obs": self.cfg.env.obs, "state": self.cfg.env.state.model_dump(),
-                "config": _jsonable(asdict(self.cfg))}
+        return {
+            "episodes": self.episodes,
+            "env_steps": self.env_steps,
+            "updates": self.agent.updates,
+            "wall_s": round(self.wall_s, 1),
+            "seed": self.seed,
+            "algo": self.cfg.agent.algo,
+            "obs": self.cfg.env.obs,
+            "state": self.cfg.env.state.model_dump(),
+            "config": _jsonable(asdict(self.cfg)),
+        }
 
     # -- metrics ----------------------------------------------------------------------------
     @property
@@ -138,13 +162,20 @@ class Trainer:
         self.recent = (self.recent + [outcome])[-100:]
         new = not self.csv_path.exists()
         row = {
-            "episode": self.episodes, "env_steps": self.env_steps, "updates": self.agent.updates,
-            "wall_s": round(self.wall_s, 2), "family": family, "outcome": outcome,
-            "return": round(ret, 3), "length": length, "success_100": self.success_rate(),
+            "episode": self.episodes,
+            "env_steps": self.env_steps,
+            "updates": self.agent.updates,
+            "wall_s": round(self.wall_s, 2),
+            "family": family,
+            "outcome": outcome,
+            "return": round(ret, 3),
+            "length": length,
+            "success_100": self.success_rate(),
             "collision_100": self.recent.count("collision") / len(self.recent),
             "alpha": round(self.agent.alpha.item(), 5),
             "critic_loss": round(self.metrics.get("critic_loss", float("nan")), 4),
-            "updates_per_s": round(self._ups, 2), "phase": self.phase,
+            "updates_per_s": round(self._ups, 2),
+            "phase": self.phase,
         }
         with open(self.csv_path, "a", newline="") as f:
             w = csv.DictWriter(f, CSV_FIELDS)
@@ -213,8 +244,9 @@ class Trainer:
                 if cfg.bc_pretrain_updates > 0 and len(self.demos) > 0:
                     self.phase = "bc"
                     loss = self.agent.pretrain_bc(self.demo_batch, cfg.bc_pretrain_updates)
-                    log.info("behaviour cloning: %d updates, loss %.4f",
-                             cfg.bc_pretrain_updates, loss)
+                    log.info(
+                        "behaviour cloning: %d updates, loss %.4f", cfg.bc_pretrain_updates, loss
+                    )
             self.wall_s += time.perf_counter() - t0
             self.phase = "random"
         last_ckpt = time.perf_counter()
@@ -235,7 +267,8 @@ class Trainer:
                 while credit >= 1.0:
                     demo = self.demo_batch() if len(self.demos) and self.agent.bc_weight() else None
                     self.metrics = self.agent.update(
-                        self.replay.sample(cfg.batch_size, self.rng, self.device), demo)
+                        self.replay.sample(cfg.batch_size, self.rng, self.device), demo
+                    )
                     credit -= 1.0
             self.wall_s += time.perf_counter() - t0
             now = time.perf_counter()

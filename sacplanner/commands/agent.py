@@ -19,6 +19,7 @@ from collections.abc import Callable
 from contextlib import ExitStack
 from typing import Any
 
+from common import keys
 from common.config import AgentZenohSettings
 from robot_agent.agent import PLANNERS, AgentSettings, RobotAgent
 from robot_agent.drivers.sim import SCENARIOS, SimRobot, SimWorld
@@ -41,6 +42,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--robot-id",
         dest="robot_ids",
         action="append",
+        type=_robot_id,
         metavar="ID",
         help="robot id (repeat for several simulated robots; default $SACP_ROBOT_ID or r1)",
     )
@@ -63,6 +65,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
+def _robot_id(text: str) -> str:
+    try:
+        return keys.validate_robot_id(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
 def _positive(text: str) -> float:
     value = float(text)
     if not value > 0:
@@ -71,11 +80,22 @@ def _positive(text: str) -> float:
 
 
 def run(args: argparse.Namespace) -> int:
-    settings = _settings(args)
+    try:
+        settings = _settings(args)
+    except ValueError as err:  # pydantic's ValidationError: bad flags or SACP_* variables
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     robot_ids = args.robot_ids or [settings.robot_id]
-    if args.driver == "ros2":
-        return _run_ros2(robot_ids, settings, args.duration)
-    return _run_sim(robot_ids, settings, args)
+    try:
+        if args.driver == "ros2":
+            return _run_ros2(robot_ids, settings, args.duration)
+        return _run_sim(robot_ids, settings, args)
+    except TimeoutError as err:  # the edge never answered
+        print(
+            f"error: {err}; is the edge up (`sacplanner serve`) or --connect right?",
+            file=sys.stderr,
+        )
+        return 1
 
 
 def _settings(args: argparse.Namespace) -> AgentSettings:

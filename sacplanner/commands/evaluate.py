@@ -32,7 +32,7 @@ def _actor(args):
 
         policy = SACPolicy.load(args.policy, args.device)
         return policy_actor(policy), env_params_for(policy.meta), str(args.policy)
-    from sacplanner.planners import make_planner
+    from services.inference.registry import make_planner
 
     return planner_actor(make_planner(args.planner)), env_params_for(None), args.planner
 
@@ -43,9 +43,10 @@ def print_report(rep: dict, title: str) -> None:
         table.add_column(col, justify="right")
     rows = [("all", rep["overall"])] + list(rep["per_family"].items())
     for name, r in rows:
-        cells = [f"{100 * r[k]['rate']:.1f}% [{100 * r[k]['ci95'][0]:.1f}, "
-                 f"{100 * r[k]['ci95'][1]:.1f}]"
-                 for k in ("goal", "collision", "timeout", "lost_sight")]
+        cells = [
+            f"{100 * r[k]['rate']:.1f}% [{100 * r[k]['ci95'][0]:.1f}, {100 * r[k]['ci95'][1]:.1f}]"
+            for k in ("goal", "collision", "timeout", "lost_sight")
+        ]
         table.add_row(name, str(r["episodes"]), *cells)
     Console().print(table)
     print(f"mean return {rep['mean_return']:.2f}, mean steps {rep['mean_steps']:.1f}")
@@ -57,8 +58,15 @@ def run(args) -> int:
     act, params, name = _actor(args)
     with Progress(transient=True) as bar:
         task = bar.add_task("eval", total=args.episodes)
-        results = run_episodes(act, args.episodes, args.seed, params, args.envs, args.family,
-                               lambda n: bar.update(task, completed=n))
+        results = run_episodes(
+            act,
+            args.episodes,
+            args.seed,
+            params,
+            args.envs,
+            args.family,
+            lambda n: bar.update(task, completed=n),
+        )
     rep = report(results, args.seed) | {"policy": name}
     print_report(rep, f"{name}: {args.episodes} held-out episodes (eval split, seed {args.seed})")
     if args.json:

@@ -16,8 +16,9 @@ def register(sub) -> None:
     p = sub.add_parser("train", help="train a policy (progress bar, CSV, checkpoints)")
     p.add_argument("--algo", choices=["drq", "rad", "sac"], default="drq")
     p.add_argument("--preset", default="edge-cpu", help="paper | edge-cpu | edge-cpu-pure")
-    p.add_argument("--obs", default="polar",
-                   choices=["polar", "cart_rotated", "cart_arrow", "cart_channel"])
+    p.add_argument(
+        "--obs", default="polar", choices=["polar", "cart_rotated", "cart_arrow", "cart_channel"]
+    )
     p.add_argument("--episodes", type=int, default=None, help="episode budget (preset's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True, help="run directory")
@@ -42,8 +43,9 @@ def build_config(args):
     if args.obs != "polar":  # Cartesian variants: square images, maybe a third channel
         c = 3 if args.obs == "cart_channel" else 2
         n = cfg.env.state.cart_size
-        cfg = replace(cfg, agent=replace(agent, network=replace(agent.network,
-                                                                 obs_shape=(c, n, n))))
+        cfg = replace(
+            cfg, agent=replace(agent, network=replace(agent.network, obs_shape=(c, n, n)))
+        )
     return cfg
 
 
@@ -53,9 +55,13 @@ def run(args) -> int:
 
     cfg = build_config(args)
     device = str(pick_device(args.device))
-    with Progress(TextColumn("[bold]{task.description}"), BarColumn(),
-                  TextColumn("{task.completed}/{task.total} ep"),
-                  TextColumn("{task.fields[stats]}"), TimeElapsedColumn()) as bar:
+    with Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total} ep"),
+        TextColumn("{task.fields[stats]}"),
+        TimeElapsedColumn(),
+    ) as bar:
         task = bar.add_task("train", total=cfg.episodes, stats="")
         last = [0.0, time.monotonic()]
 
@@ -66,16 +72,28 @@ def run(args) -> int:
             last[0] = now
             if now - last[1] >= 60.0:  # a plain log line too, for runs in the background
                 last[1] = now
-                log.info("%s episode %d success100=%.3f updates=%d %.1f upd/s alpha=%.4f",
-                         tr.phase, tr.episodes, tr.success_rate(), tr.agent.updates, tr._ups,
-                         tr.agent.alpha.item())
-            bar.update(task, completed=tr.episodes, description=tr.phase,
-                       stats=f"success100={tr.success_rate():.2f} upd={tr.agent.updates} "
-                             f"{tr._ups:.1f} upd/s alpha={tr.agent.alpha.item():.3f}")
+                log.info(
+                    "%s episode %d success100=%.3f updates=%d %.1f upd/s alpha=%.4f",
+                    tr.phase,
+                    tr.episodes,
+                    tr.success_rate(),
+                    tr.agent.updates,
+                    tr._ups,
+                    tr.agent.alpha.item(),
+                )
+            bar.update(
+                task,
+                completed=tr.episodes,
+                description=tr.phase,
+                stats=f"success100={tr.success_rate():.2f} upd={tr.agent.updates} "
+                f"{tr._ups:.1f} upd/s alpha={tr.agent.alpha.item():.3f}",
+            )
 
         trainer = Trainer(cfg, args.out, args.seed, device, progress)
         summary = trainer.run(resume=args.resume)
         bar.update(task, completed=trainer.episodes)
-    print(f"done: {summary['episodes']} episodes, {summary['updates']} updates, "
-          f"success (last 100) {summary['success_100']:.3f}; policy: {args.out / 'policy.pt'}")
+    print(
+        f"done: {summary['episodes']} episodes, {summary['updates']} updates, "
+        f"success (last 100) {summary['success_100']:.3f}; policy: {args.out / 'policy.pt'}"
+    )
     return 0

@@ -1,0 +1,248 @@
+"""The closed loop, in-process: world -> LiDAR scan + odometry -> costmap stage ->
+waypoint stage -> planner (inference stage) -> kinematics, one tick every 0.2 s.
+
+The stages are the deployment's own objects and exchange the deployment's own
+messages, so what this loop measures is what the distributed system would do
+with zero network latency. As in the paper, a collision with an obstacle that is
+not in the map (the C2 box, a pedestrian) removes that obstacle so the run can
+still reach its goal; a collision with the map itself aborts the run.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.costmap import CostmapParams
+from common.messages import Goal, LaserScan, Odometry
+from services.costmap.stage import CostmapStage
+from services.inference.planners.base import LocalPlanner
+from services.inference.stage import InferenceStage
+from services.waypoint.stage import WaypointStage
+from sim.kinematics import DriveLimits, RobotState, step
+from sim.lidar import Lidar, LidarParams
+from sim.scenarios.unix_maze import Scenario, add_unexpected
+from sim.world import World
+
+ROBOT_ID = "r1"
+
+
+@dataclass
+class Tick:
+    t: float
+    x: float
+    y: float
+    yaw: float
+    v: float
+    w: float
+    v_cmd: float
+    w_cmd: float
+    front: float  # nearest obstacle within +-pi/4 of the yaw, m
+    waypoint: tuple[float, float]
+
+
+@dataclass
+class RunResult:
+    scenario: str
+    planner: str
+    swapped: bool
+    seed: int
+    ticks: list[Tick] = field(default_factory=list)
+    collisions: list[tuple[float, float, str]] = field(default_factory=list)  # x, y, what
+    reached: bool = False
+    aborted: str | None = None  # "map_collision" | "timeout" | None
+    plan_length: float = 0.0
+    obstacle_trace: list[tuple[float, float, float]] = field(default_factory=list)  # x, y, r
+    unexpected: list[tuple[float, float, float]] = field(default_factory=list)
+
+    @property
+    def time(self) -> float:
+        return self.ticks[-1].t if self.ticks else 0.0
+
+    @property
+    def distance(self) -> float:
+        xy = np.array([(k.x, k.y) for k in self.ticks])
+        return float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum()) if len(xy) > 1 else 0.0
+
+    def metrics(self, dt: float) -> dict:
+        v = np.array([k.v for k in self.ticks])
+        w = np.array([k.w for k in self.ticks])
+        acc = np.diff(v) / dt if len(v) > 1 else np.zeros(0)
+        jerk = np.diff(acc) / dt if len(acc) > 1 else np.zeros(0)
+        success = self.reached and self.aborted is None
+        spl = (self.plan_length / max(self.distance, self.plan_length)) if success else 0.0
+        return {
+            "time": self.time,
+            "distance": self.distance,
+            "speed": self.distance / self.time if self.time > 0 else 0.0,
+            "collisions": len(self.collisions),
+            "collided": bool(self.collisions),
+            "reached": self.reached,
+            "aborted": self.aborted,
+            "rms_jerk": float(np.sqrt(np.mean(jerk**2))) if len(jerk) else 0.0,
+            "mean_abs_dw": float(np.mean(np.abs(np.diff(w)))) if len(w) > 1 else 0.0,
+            "reversing_s": float(np.sum(v < -0.01) * dt),
+            "spl": spl,
+        }
+
+
+class ClosedLoop:
+    def __init__(
+        self,
+        scenario: Scenario,
+        planner: LocalPlanner,
+        seed: int = 0,
+        dt: float = 0.2,
+        max_time: float = 120.0,
+        limits: DriveLimits | None = None,
+        lidar: LidarParams | None = None,
+        costmap: CostmapParams | None = None,
+        pose_jitter: float = 0.05,
+        range_noise: float = 0.01,
+    ):
+        self.scenario, self.planner, self.seed = scenario, planner, seed
+        self.dt, self.max_time = dt, max_time
+        self.limits = limits or DriveLimits()
+        self.rng = np.random.default_rng(seed)
+        lp = (lidar or LidarParams()).model_copy(update={"range_noise_std": range_noise})
+        self.lidar = Lidar(lp)
+        self.costmap_stage = CostmapStage(costmap, scenario.map)
+        self.waypoint_stage = WaypointStage(scenario.map)
+        self.inference = InferenceStage({planner.name: planner}, planner.name)
+        self.world: World = scenario.world_factory()
+        sx, sy, syaw = scenario.start
+        j = pose_jitter
+        self.robot = RobotState(
+            sx + self.rng.uniform(-j, j),
+            sy + self.rng.uniform(-j, j),
+            syaw + self.rng.uniform(-j, j),
+        )
+        self._pristine = self.world.grid.data.copy()  # to remove a hit unexpected obstacle
+
+    def _messages(self, seq: int, t: float) -> tuple[LaserScan, Odometry]:
+        r, lp = self.robot, self.lidar.params
+        occ = self.world.occupancy(exclude_robot=ROBOT_ID)
+        ranges = self.lidar.cast(
+            occ, self.world.resolution, self.world.origin, r.x, r.y, r.yaw, self.rng
+        )
+        scan = LaserScan(
+            robot_id=ROBOT_ID,
+            seq=seq,
+            stamp=t,
+            angle_min=lp.angle_min,
+            angle_max=lp.angle_max,
+            angle_increment=lp.angle_increment,
+            range_min=lp.range_min,
+            range_max=lp.range_max,
+            ranges=ranges,
+        )
+        odom = Odometry(robot_id=ROBOT_ID, seq=seq, stamp=t, x=r.x, y=r.y, yaw=r.yaw, v=r.v, w=r.w)
+        return scan, odom
+
+    def run(self) -> RunResult:
+        sc = self.scenario
+        res = RunResult(sc.name, self.planner.name, sc.swapped, self.seed)
+        goal = Goal(
+            robot_id=ROBOT_ID, stamp=0.0, x=sc.goal[0], y=sc.goal[1], yaw=sc.goal[2], goal_id=1
+        )
+        t, seq = 0.0, 0
+        while t <= self.max_time:
+            self.world.robots[ROBOT_ID] = (self.robot.x, self.robot.y, self.robot.yaw)
+            scan, odom = self._messages(seq, t)
+            costmap = self.costmap_stage.update(scan, odom)
+            waypoint = self.waypoint_stage.update(costmap, goal)
+            if seq == 0:
+                res.plan_length = _length(waypoint.path)
+                if sc.unexpected_static:
+                    res.unexpected = add_unexpected(self.world, sc, np.asarray(waypoint.path))
+            if waypoint.goal_reached:
+                res.reached = True
+                break
+            cmd = self.inference.plan(costmap, waypoint)
+            front = self.world.nearest_front_obstacle(
+                self.robot.x,
+                self.robot.y,
+                self.robot.yaw,
+                self.world.occupancy(exclude_robot=ROBOT_ID),
+            )
+            res.ticks.append(
+                Tick(
+                    t,
+                    self.robot.x,
+                    self.robot.y,
+                    self.robot.yaw,
+                    self.robot.v,
+                    self.robot.w,
+                    cmd.v,
+                    cmd.w,
+                    front,
+                    (waypoint.x, waypoint.y),
+                )
+            )
+            for ob in self.world.obstacles:
+                res.obstacle_trace.append((ob.x, ob.y, ob.radius))
+            if self._drive(cmd.v, cmd.w, res):
+                break
+            t += self.dt
+            seq += 1
+        else:
+            res.aborted = "timeout"
+        if not res.ticks or res.ticks[-1].t < t:
+            res.ticks.append(
+                Tick(
+                    t,
+                    self.robot.x,
+                    self.robot.y,
+                    self.robot.yaw,
+                    self.robot.v,
+                    self.robot.w,
+                    0.0,
+                    0.0,
+                    math.inf,
+                    (math.nan, math.nan),
+                )
+            )
+        return res
+
+    def _drive(self, v_cmd: float, w_cmd: float, res: RunResult) -> bool:
+        """Advance one tick; True when the run must stop (a collision with the map)."""
+        sub = 4
+        for s in step(self.robot, v_cmd, w_cmd, self.dt, self.limits, substeps=sub):
+            self.world.step(self.dt / sub)
+            hit = self._collision(s)
+            if hit is None:
+                self.robot = s
+                continue
+            res.collisions.append((s.x, s.y, hit))
+            self.robot = RobotState(self.robot.x, self.robot.y, self.robot.yaw)  # stopped
+            if hit == "map":
+                res.aborted = "map_collision"
+                return True
+            return False
+        return False
+
+    def _collision(self, s: RobotState) -> str | None:
+        """What the footprint at ``s`` hits; an unexpected obstacle hit is removed (paper)."""
+        world = self.world
+        for ob in list(world.obstacles):
+            if (
+                world.collides(s.x, s.y, s.yaw, occupied=np.zeros_like(world.static))
+                and math.hypot(ob.x - s.x, ob.y - s.y) < ob.radius + 0.3
+            ):
+                world.obstacles.remove(ob)
+                return "pedestrian"
+        if not world.collides(s.x, s.y, s.yaw, occupied=world.static):
+            return None
+        pristine = self._pristine >= 50
+        if world.collides(s.x, s.y, s.yaw, occupied=pristine):
+            return "map"
+        world.grid.data[:] = self._pristine  # the unexpected static box: take it away
+        world.static = world.grid.occupied()
+        return "unexpected_static"
+
+
+def _length(path) -> float:
+    p = np.asarray(path, dtype=np.float64)
+    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0
