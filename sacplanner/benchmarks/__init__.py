@@ -12,4 +12,7 @@ BENCHES: dict[str, str] = {
     "costmap": "sacplanner.benchmarks.costmap_bench",
     "polar": "sacplanner.benchmarks.polar_bench",
     "env": "sacplanner.benchmarks.env_bench",
+    "train": "sacplanner.benchmarks.train_bench",
+    "policy": "sacplanner.benchmarks.policy_bench",
+    "planners": "sacplanner.benchmarks.planners_bench",
 }

@@ -1,0 +1,37 @@
+"""Inference latency of the shipped policy at batch 1 and batch 64, and states/s."""
+
+from __future__ import annotations
+
+DESCRIPTION = "SACPolicy.act latency at batch 1 and 64, states/s (the shipped model)"
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--policy", default=None, help="checkpoint (default: shipped model)")
+    parser.add_argument("--calls", type=int, default=300)
+    parser.add_argument("--threads", type=int, default=1)
+
+
+def run(args) -> dict:
+    import numpy as np
+    import torch
+
+    from sacplanner.benchmarks.common import summary, time_calls
+    from services.inference.planners.sac import DEFAULT_POLICY
+    from services.inference.policy import SACPolicy
+
+    torch.set_num_threads(args.threads)
+    policy = SACPolicy.load(args.policy or DEFAULT_POLICY, "cpu")
+    rng = np.random.default_rng(0)
+    figures: dict = {
+        "torch_threads": args.threads,
+        "obs_shape": "x".join(map(str, policy.obs_shape)),
+    }
+    for b in (1, 8, 64):
+        states = rng.integers(0, 256, (b, *policy.obs_shape), dtype=np.uint8)
+        t = time_calls(lambda i, s=states: policy.act(s), args.calls)
+        figures |= summary(f"batch{b}", t)
+        figures[f"batch{b}_states_per_s"] = round(b / float(np.median(t)), 1)
+    figures["batch64_vs_64x_batch1"] = round(
+        64 * figures["batch1_ms_median"] / figures["batch64_ms_median"], 2
+    )
+    return figures
