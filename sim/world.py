@@ -153,7 +153,7 @@ class World:
         max_range: float = 8.0,
         half_angle: float = math.pi / 4,
     ) -> float:
-        """Distance to the nearest solid cell within +-half_angle of the yaw (the paper's metric)."""
+        """Nearest solid cell within +-half_angle of the yaw, m (the paper's front distance)."""
         rows, cols = np.nonzero(occupied)
         if rows.size == 0:
             return math.inf

@@ -21,16 +21,21 @@ from training.presets import preset
 from training.replay import NStepAccumulator
 from training.train import Trainer
 
-TINY_NET = NetworkConfig(obs_shape=(2, 32, 32), conv_strides=(2, 2, 1, 1), hidden_dim=64,
-                         mlp_layers=2)
+TINY_NET = NetworkConfig(
+    obs_shape=(2, 32, 32), conv_strides=(2, 2, 1, 1), hidden_dim=64, mlp_layers=2
+)
 
 
 def _batch(b=8):
     g = torch.Generator().manual_seed(0)
-    return {"obs": torch.randint(0, 255, (b, 2, 32, 32), dtype=torch.uint8, generator=g),
-            "next_obs": torch.randint(0, 255, (b, 2, 32, 32), dtype=torch.uint8, generator=g),
-            "action": torch.rand(b, 2, generator=g) * 0.4 - 0.2, "reward": torch.randn(b, generator=g),
-            "not_done": torch.ones(b), "discount": torch.full((b,), 0.99)}
+    return {
+        "obs": torch.randint(0, 255, (b, 2, 32, 32), dtype=torch.uint8, generator=g),
+        "next_obs": torch.randint(0, 255, (b, 2, 32, 32), dtype=torch.uint8, generator=g),
+        "action": torch.rand(b, 2, generator=g) * 0.4 - 0.2,
+        "reward": torch.randn(b, generator=g),
+        "not_done": torch.ones(b),
+        "discount": torch.full((b,), 0.99),
+    }
 
 
 def test_random_shift_moves_content_and_keeps_shape():
@@ -65,8 +70,9 @@ def test_targets_update_every_second_step():
     moved = [p.clone() for p in agent.critic_target.parameters()]
     assert any(not torch.equal(a, b) for a, b in zip(snapshot, moved, strict=True))
     agent.update(_batch())  # update 1: targets stay
-    assert all(torch.equal(a, b) for a, b in
-               zip(moved, agent.critic_target.parameters(), strict=True))
+    assert all(
+        torch.equal(a, b) for a, b in zip(moved, agent.critic_target.parameters(), strict=True)
+    )
 
 
 def test_nstep_returns_and_bootstrapping():
@@ -110,8 +116,17 @@ def _tiny_config(episodes, **kw):
     cfg = preset("edge-cpu")
     agent = replace(cfg.agent, network=TINY_NET, bc_decay_updates=400)
     env = cfg.env.model_copy(update={"family": "open"})
-    return replace(cfg, agent=agent, env=env, episodes=episodes, num_envs=2, batch_size=32,
-                   capacity=20000, threads=1, **kw)
+    return replace(
+        cfg,
+        agent=agent,
+        env=env,
+        episodes=episodes,
+        num_envs=2,
+        batch_size=32,
+        capacity=20000,
+        threads=1,
+        **kw,
+    )
 
 
 @pytest.mark.timeout(300)
@@ -124,8 +139,13 @@ def test_short_training_run_beats_random_policy(tmp_path):
     trained = run_episodes(policy_actor(policy), 30, seed=11, params=params, num_envs=6)
     rng = np.random.default_rng(0)
     low, high = np.array([-0.3, -1.2]), np.array([0.5, 1.2])
-    random = run_episodes(lambda envs, obs: rng.uniform(low, high, (len(envs), 2)), 30, seed=11,
-                          params=params, num_envs=6)
+    random = run_episodes(
+        lambda envs, obs: rng.uniform(low, high, (len(envs), 2)),
+        30,
+        seed=11,
+        params=params,
+        num_envs=6,
+    )
     success = lambda rs: np.mean([r["outcome"] == "goal" for r in rs])  # noqa: E731
     assert success(trained) >= success(random) + 0.3
     assert (tmp_path / "run" / "learning_curve.png").stat().st_size > 1000
@@ -134,9 +154,24 @@ def test_short_training_run_beats_random_policy(tmp_path):
 @pytest.mark.timeout(300)
 def test_killed_run_resumes_at_its_checkpoint(tmp_path):
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "sacplanner.cli", "train", "--preset", "smoke",
-           "--episodes", "24", "--seed", "2", "--out", str(out), "--family", "open",
-           "--checkpoint-every", "1"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "sacplanner.cli",
+        "train",
+        "--preset",
+        "smoke",
+        "--episodes",
+        "24",
+        "--seed",
+        "2",
+        "--out",
+        str(out),
+        "--family",
+        "open",
+        "--checkpoint-every",
+        "1",
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 200
     ckpt = out / "checkpoint.pt"
@@ -150,8 +185,7 @@ def test_killed_run_resumes_at_its_checkpoint(tmp_path):
     proc.wait(10)
     state = torch.load(ckpt, weights_only=False)
     assert 0 < state["episodes"] < 24
-    done = subprocess.run(cmd + ["--resume"], capture_output=True, text=True,
-                          timeout=250)
+    done = subprocess.run(cmd + ["--resume"], capture_output=True, text=True, timeout=250)
     assert done.returncode == 0, done.stderr[-2000:]
     with open(out / "metrics.csv", newline="") as f:
         episodes = [int(r["episode"]) for r in csv.DictReader(f)]

@@ -28,6 +28,7 @@ def _batch(shape, b, torch):
 def run(args) -> dict:
     import time
     from dataclasses import replace
+    from pathlib import Path
 
     import numpy as np
     import torch
@@ -39,7 +40,7 @@ def run(args) -> dict:
     torch.set_num_threads(args.threads)
     figures: dict = {
         "torch_threads": args.threads,
-        "amx_bf16": "amx_bf16" in open("/proc/cpuinfo").read(),
+        "amx_bf16": "amx_bf16" in Path("/proc/cpuinfo").read_text(),
     }
     for name in args.presets.split(","):
         cfg = preset(name)
