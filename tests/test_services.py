@@ -28,7 +28,12 @@ from common.messages import Costmap, Goal, LaserScan, Odometry, VelocityCommand
 from common.transport import open_session_retrying, wait_until
 from sacplanner.commands import goal as goal_command
 from sacplanner.commands import health as health_command
+from services.base import MAX_REJECT_REASONS, LatestPerRobot, SeqPairs, ServiceCounters
+from services.costmap.stage import CostmapStage
 from services.edge import EdgeSettings, run_edge
+from services.inference.planners.shortest_path import ShortestPathPlanner
+from services.inference.stage import InferenceStage
+from services.waypoint.stage import WaypointStage
 
 WAIT_S = 5.0
 TICK_S = 0.05
@@ -102,18 +107,23 @@ class FakeRobot:
     def put(self, topic: Topic, payload: bytes) -> None:
         self.publishers[topic].put(payload)
 
-    def tick(self, seq: int) -> None:
+    def odometry(self, seq: int) -> Odometry:
         stamp = 1000.0 + 0.2 * seq  # the robot's own clock, unrelated to the edge's
-        self.stamps[seq] = stamp
-        odom = Odometry(
-            robot_id=self.robot_id, seq=seq, stamp=stamp, x=0.0, y=0.0, yaw=0.0, v=0, w=0
+        return Odometry(
+            robot_id=self.robot_id, seq=seq, stamp=stamp, x=0.0, y=0.0, yaw=0.0, v=0.0, w=0.0
         )
-        self.put(Topic.ODOM, encode(odom))
-        self.put(Topic.SCAN, encode(_scan(self.robot_id, seq, stamp)))
 
-    def send_goal(self, x: float = 3.0, y: float = 0.0) -> None:
-        goal = Goal(robot_id=self.robot_id, stamp=0.0, x=x, y=y, goal_id=1)
-        self.put(Topic.GOAL, encode(goal))
+    def tick(self, seq: int) -> None:
+        odom = self.odometry(seq)
+        self.stamps[seq] = odom.stamp
+        self.put(Topic.ODOM, encode(odom))
+        self.put(Topic.SCAN, encode(_scan(self.robot_id, seq, odom.stamp)))
+
+    def goal(self) -> Goal:
+        return Goal(robot_id=self.robot_id, stamp=0.0, x=3.0, y=0.0, goal_id=1)
+
+    def send_goal(self) -> None:
+        self.put(Topic.GOAL, encode(self.goal()))
 
     def drive(self, commands: int, first_seq: int = 0, goal: bool = True) -> list:
         """Tick until `commands` commands came back; their (key, command)s."""
@@ -158,6 +168,14 @@ def test_each_robot_gets_its_own_commands_echoing_its_ticks(edge):
                 assert all(e.t_in <= e.t_out for e in command.trace)
                 assert command.planner == "sp"
             assert command.v > 0.0  # open space, goal 3 m ahead: it drives
+            # The same stages composed in-process give the same command for the same tick.
+            seq = command.seq
+            costmap = CostmapStage().update(
+                _scan(robot.robot_id, seq, command.stamp), robot.odometry(seq)
+            )
+            waypoint = WaypointStage().update(costmap, robot.goal())
+            local = InferenceStage({"sp": ShortestPathPlanner()}, "sp").plan(costmap, waypoint)
+            assert (local.v, local.w) == (command.v, command.w)
 
 
 def test_a_malformed_scan_is_rejected_and_counted_while_others_are_served(edge):
@@ -252,3 +270,51 @@ def test_a_burst_of_scans_is_answered_latest_only(edge):
     # Every tick not answered was dropped and counted: as stale, or as halves left unpaired.
     dropped = sum(after[k] - before[k] for k in ("dropped_stale", "unpaired"))
     assert dropped >= 20 - len(answered), (answered, after)
+
+
+# --- the shared machinery, without a network ---
+
+
+def test_latest_slot_keeps_the_newest_item_per_robot_in_arrival_order():
+    slot: LatestPerRobot[int] = LatestPerRobot()
+    assert slot.put("r1", 1) is False
+    assert slot.put("r2", 10) is False
+    assert slot.put("r1", 2) is True  # r1's 1 was never taken: stale
+    assert [(robot, item) for robot, _, item in slot.take()] == [("r1", 2), ("r2", 10)]
+    assert slot.take(timeout_s=0.01) == []
+
+
+def test_latest_slot_waits_a_window_for_a_fuller_batch_and_wakes_on_close():
+    slot: LatestPerRobot[int] = LatestPerRobot()
+    slot.put("r1", 1)
+    threading.Timer(0.05, slot.put, args=("r2", 2)).start()
+    batch = slot.take(max_items=2, window_s=2.0)
+    assert [robot for robot, _, _ in batch] == ["r1", "r2"]  # did not wait the whole window
+    threading.Timer(0.05, slot.close).start()
+    started = time.monotonic()
+    assert slot.take(timeout_s=2.0) == []
+    assert time.monotonic() - started < 1.0
+
+
+def test_seq_pairs_match_halves_in_either_order_and_drop_older_incomplete_ones():
+    counters = ServiceCounters(("unpaired",))
+    pairs: SeqPairs[str, str] = SeqPairs(counters, window=3)
+    assert pairs.add_second("r1", 5, "scan5") is None  # the scan came first
+    assert pairs.add_first("r1", 4, "odom4") is None
+    assert pairs.add_first("r1", 5, "odom5") == ("odom5", "scan5")
+    assert counters.events["unpaired"] == 1  # odom4 can no longer be of use
+    for seq in range(6, 10):  # only the newest 3 incomplete seqs wait
+        pairs.add_first("r1", seq, f"odom{seq}")
+    assert counters.events["unpaired"] == 2
+    assert pairs.add_second("r1", 6, "scan6") is None  # 6 was the one dropped
+    assert pairs.add_second("r1", 9, "scan9") == ("odom9", "scan9")
+    assert pairs.add_second("r2", 9, "scan9") is None  # robots never mix
+
+
+def test_rejection_reasons_are_bounded_whatever_the_sender_names():
+    counters = ServiceCounters()
+    for i in range(MAX_REJECT_REASONS + 10):
+        counters.reject(f"scan:extra_field_{i}")
+    rejected = counters.snapshot()["rejected"]
+    assert len(rejected) == MAX_REJECT_REASONS + 1
+    assert rejected["other"] == 10

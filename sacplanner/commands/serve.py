@@ -14,6 +14,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+import zenoh
+
 from common.config import ZenohSettings
 from common.grid import MapFormatError
 from services.edge import SERVICE_NAMES, EdgeSettings, run_edge
@@ -84,4 +86,7 @@ def run(args) -> int:
     except (FileNotFoundError, MapFormatError, ValueError) as err:
         print(f"sacplanner serve: {err}", file=sys.stderr)
         return 2
+    except zenoh.ZError as err:  # e.g. the listen port is taken by another edge
+        print(f"sacplanner serve: cannot open the Zenoh session: {err}", file=sys.stderr)
+        return 1
     return 0

@@ -15,17 +15,20 @@ Each robot picks its planner at run time on ``sacp/robot/{id}/planner`` with the
 
 from __future__ import annotations
 
+import logging
 import time
 
 import zenoh
 from pydantic import Field
 
 from common.keys import Topic
-from common.messages import Costmap, Name, Waypoint, WireModel
+from common.messages import Costmap, Name, VelocityCommand, Waypoint, WireModel
 from services.base import COMMAND_QOS, SeqPairs, ServiceSettings, ZenohService
 from services.inference.registry import PLANNER_NAMES
 from services.inference.stage import InferenceStage, Pair
 from sim.kinematics import DriveLimits
+
+log = logging.getLogger(__name__)
 
 
 class PlannerChoice(WireModel):
@@ -127,12 +130,24 @@ class InferenceService(ZenohService):
             if not pairs:
                 return
             self.counters.count("batches")
-            for command in self.stage.plan_batch(pairs):
-                self.guarded(
-                    command.robot_id,
-                    self.publish,
-                    command.robot_id,
-                    Topic.CMD_VEL,
-                    command,
-                    COMMAND_QOS,
-                )
+            for command in self._plan(pairs):
+                self.guarded(command.robot_id, self._send, command)
+
+    def _plan(self, pairs: list[Pair]) -> list[VelocityCommand]:
+        """One batch; if it fails, each robot alone, so one bad input stops only its robot."""
+        try:
+            return self.stage.plan_batch(pairs)
+        except Exception:
+            log.exception("inference: a batch of %d failed, planning one by one", len(pairs))
+            self.counters.count("errors")
+        commands: list[VelocityCommand] = []
+        for costmap, waypoint in pairs:
+            try:
+                commands.append(self.stage.plan(costmap, waypoint))
+            except Exception:
+                log.exception("inference: planning failed for robot %s", costmap.robot_id)
+                self.counters.count("errors")
+        return commands
+
+    def _send(self, command: VelocityCommand) -> None:
+        self.publish(command.robot_id, Topic.CMD_VEL, command, COMMAND_QOS)
