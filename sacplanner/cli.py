@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "goal",
     "health",
     "agent",
+    "demo",
 )
 
 

@@ -251,6 +251,28 @@ def test_a_missing_policy_names_the_path_and_how_to_train_one(tmp_path):
     assert str(missing) in str(err.value)
 
 
+def test_sac_plans_every_robot_of_a_batch_in_one_forward_pass(tmp_path):
+    import torch
+
+    from services.inference.policy import NetworkConfig, PolicyNetwork, policy_blob
+
+    torch.manual_seed(0)
+    path = tmp_path / "policy.pt"
+    torch.save(policy_blob(PolicyNetwork(NetworkConfig()), meta={}), path)
+    planner = make_planner("sac", policy_path=path)
+    batch_sizes: list[int] = []
+    planner.policy.network.register_forward_hook(
+        lambda _module, args, _out: batch_sizes.append(args[0].shape[0])
+    )
+    commands = InferenceStage({"sac": planner}, "sac").plan_batch(
+        [_pair("r1"), _pair("r2", x=1.0), _pair("r3", x=2.0)]
+    )
+    assert batch_sizes == [3]
+    assert [c.robot_id for c in commands] == ["r1", "r2", "r3"]
+    assert all(c.planner == "sac" for c in commands)
+    assert all(-0.3 <= c.v <= 0.5 and -1.2 <= c.w <= 1.2 for c in commands)  # the action scale
+
+
 # --- the stages composed in-process, as the simulator does ---
 
 

@@ -172,7 +172,7 @@ EOF
     "sacp/robot/*/planner"
   rule robots-watch-services ingress declare_liveliness_subscriber,liveliness_query \
     "sacp/alive/service/**"
-  rule robots-see-services egress liveliness_token,reply "sacp/alive/service/**"
+  rule robots-see-services egress liveliness_token "sacp/alive/service/**"
   echo '      // Services: subscribe to what their stage reads, publish what it writes.'
   service_rules costmap "scan odom" costmap
   service_rules waypoint "goal costmap" waypoint
@@ -182,19 +182,18 @@ EOF
 EOF
   rule services-watch-robots ingress declare_liveliness_subscriber,liveliness_query \
     "sacp/alive/robot/*"
-  rule services-see-robots egress liveliness_token,reply "sacp/alive/robot/*"
+  rule services-see-robots egress liveliness_token "sacp/alive/robot/*"
   rule services-health-queries egress query "sacp/service/*/*/health"
   echo '      // Health checkers (the services'"'"' own Docker healthchecks, ops): ask every service.'
   rule health-ask ingress query "sacp/service/*/*/health"
   rule health-replies egress reply "sacp/service/*/*/health"
-  rule health-see-queryables egress declare_queryable "sacp/service/*/*/health"
   echo '      // ops: watch every robot topic and liveliness token, send goals.'
   rule ops-subscribe ingress declare_subscriber "sacp/robot/**"
   rule ops-receive egress put "sacp/robot/**"
   rule ops-goal ingress put "sacp/robot/*/goal"
   rule ops-see-goal-subscribers egress declare_subscriber "sacp/robot/*/goal"
   rule ops-watch ingress declare_liveliness_subscriber,liveliness_query "sacp/alive/**"
-  rule ops-see-tokens egress liveliness_token,reply "sacp/alive/**"
+  rule ops-see-tokens egress liveliness_token "sacp/alive/**"
   echo '      // router: another router of the mesh relays everything of the deployment.'
   rule mesh ingress,egress put,delete,declare_subscriber,query,declare_queryable,reply,liveliness_token,declare_liveliness_subscriber,liveliness_query \
     "sacp/**"
@@ -225,7 +224,7 @@ EOF
   printf '      { id: "services", subjects: ["services"], rules: %s },\n' \
     "$(json_list services-watch-robots services-see-robots services-health-queries)"
   printf '      { id: "health", subjects: ["health"], rules: %s },\n' \
-    "$(json_list health-ask health-replies health-see-queryables)"
+    "$(json_list health-ask health-replies)"
   printf '      { id: "ops", subjects: ["ops"], rules: %s },\n' \
     "$(json_list ops-subscribe ops-receive ops-goal ops-see-goal-subscribers ops-watch ops-see-tokens)"
   printf '      { id: "router", subjects: ["router"], rules: ["mesh"] },\n'

@@ -17,10 +17,12 @@ import sys
 import time
 from collections.abc import Callable
 from contextlib import ExitStack
+from pathlib import Path
 from typing import Any
 
 from common import keys
 from common.config import AgentZenohSettings
+from common.grid import save_map
 from robot_agent.agent import PLANNERS, AgentSettings, RobotAgent
 from robot_agent.drivers.sim import SCENARIOS, SimRobot, SimWorld
 from sim.lidar import LidarParams
@@ -62,6 +64,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--lidar-noise", type=float, default=0.0, metavar="M", help="sim LiDAR range noise std, m"
     )
     parser.add_argument("--seed", type=int, default=0, help="sim noise seed")
+    parser.add_argument(
+        "--trajectories",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="sim: write every robot's trajectory and summary here as JSON at the end",
+    )
     parser.set_defaults(func=run)
 
 
@@ -145,9 +154,26 @@ def _run_sim(robot_ids: list[str], settings: AgentSettings, args: argparse.Names
                 _log_progress(agent, world.robot(agent.robot_id))
 
         _wait(args.duration, progress)
-    for agent in agents:
-        print(json.dumps(_summary(agent, world.robot(agent.robot_id))))
+    summaries = [_summary(agent, world.robot(agent.robot_id)) for agent in agents]
+    for summary in summaries:
+        print(json.dumps(summary))
+    if args.trajectories is not None:
+        _write_trajectories(args.trajectories, args.scenario, world, summaries)
     return 0
+
+
+def _write_trajectories(path: Path, scenario: str, world: SimWorld, summaries: list) -> None:
+    robots = {}
+    for summary in summaries:
+        robot = world.robot(summary["robot_id"])
+        robots[summary["robot_id"]] = {
+            "summary": summary,
+            "goal": None if robot.goal() is None else [robot.goal().x, robot.goal().y],
+            "trajectory": [[p.t, p.x, p.y, p.yaw, p.v, p.w, p.state] for p in robot.trajectory()],
+        }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    world_map = save_map(world.world.grid, path.with_suffix(".map.yaml"))
+    path.write_text(json.dumps({"scenario": scenario, "map": world_map.name, "robots": robots}))
 
 
 def _wait(duration: float | None, progress: Callable[[], None]) -> None:

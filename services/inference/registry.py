@@ -32,14 +32,21 @@ def make_planner(
 
 
 def _sac_planner(policy_path: str | Path | None) -> LocalPlanner:
+    if policy_path is not None:
+        _require_policy(Path(policy_path))  # before importing torch: a typo fails fast
     # Imported here: torch is only loaded by deployments that serve the policy.
     from services.inference.planners.sac import DEFAULT_POLICY, SACPlanner
 
     path = Path(policy_path) if policy_path is not None else DEFAULT_POLICY
+    _require_policy(path)
+    return SACPlanner(path)
+
+
+def _require_policy(path: Path) -> None:
     if not path.is_file():
         raise FileNotFoundError(
             f"SAC policy checkpoint not found: {path}. Train one with "
-            f"`sacplanner train --out runs/drq` and copy runs/drq/policy.pt to {DEFAULT_POLICY}, "
-            "pass --policy PATH (SACP_POLICY_PATH), or serve --planner dwa|sp."
+            "`sacplanner train --out runs/drq` and copy runs/drq/policy.pt to "
+            "models/sacplanner-drq.pt, pass --policy PATH (SACP_POLICY_PATH), "
+            "or serve --planner dwa|sp."
         )
-    return SACPlanner(path)
