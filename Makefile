@@ -16,6 +16,7 @@ venv: $(STAMP)
 
 demo: $(STAMP)
 	$(BIN)/sacplanner render --scenario c1 --out demo/
+	$(BIN)/sacplanner demo --robots 3 --planner sac --out demo/ --json demo/outcome.json
 
 test: $(STAMP)
 	$(BIN)/ruff check .

@@ -56,6 +56,12 @@ def _stop(proc: subprocess.Popen, timeout: float = 10.0) -> None:
 
 
 def run(args) -> int:
+    args.out.mkdir(parents=True, exist_ok=True)
+    with open(args.out / "edge.log", "w") as edge_log, open(args.out / "agent.log", "w") as log:
+        return _run(args, edge_log, log)
+
+
+def _run(args, edge_log, agent_log) -> int:
     from common.config import AgentZenohSettings
     from common.transport import open_session_retrying
     from sacplanner.demo_view import FleetStatus, outcome_table, plot_fleet
@@ -63,7 +69,6 @@ def run(args) -> int:
     console = Console()
     port = _port(args.port)
     endpoint = f"tcp/127.0.0.1:{port}"
-    args.out.mkdir(parents=True, exist_ok=True)
     trajectories = args.out / "trajectories.json"
     robots = [f"r{i + 1}" for i in range(args.robots)]
     edge = subprocess.Popen(
