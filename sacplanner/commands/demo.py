@@ -74,7 +74,7 @@ def _run(args, edge_log, agent_log) -> int:
     edge = subprocess.Popen(
         _cli("serve", "--planner", args.planner, "--listen", endpoint),
         stdout=subprocess.DEVNULL,
-        stderr=open(args.out / "edge.log", "w"),
+        stderr=edge_log,
     )
     agent_cmd = [
         "agent",
@@ -95,7 +95,7 @@ def _run(args, edge_log, agent_log) -> int:
         _cli(*agent_cmd),
         stdout=subprocess.PIPE,
         text=True,
-        stderr=open(args.out / "agent.log", "w"),
+        stderr=agent_log,
     )
     console.print(
         f"edge on {endpoint} (planner {args.planner}), {len(robots)} robots in "
