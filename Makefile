@@ -26,6 +26,10 @@ bench: $(STAMP)
 	$(BIN)/sacplanner bench costmap --json bench/out/costmap.json
 	$(BIN)/sacplanner bench polar --json bench/out/polar.json
 	$(BIN)/sacplanner bench env --json bench/out/env.json
+	$(BIN)/sacplanner bench train --json bench/out/train.json
+	$(BIN)/sacplanner bench policy --json bench/out/policy.json
+	$(BIN)/sacplanner bench planners --json bench/out/planners.json
+	$(BIN)/sacplanner bench latency --sweep 1,10,50,100 --rate 5 --duration 20 --json bench/out/latency.json
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

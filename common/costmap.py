@@ -88,16 +88,35 @@ class CostmapGrid:
         return out
 
 
+_LUT_STEPS = 16  # distance-table entries per cell: costs within 1/16 cell of exact
+
+
+@lru_cache(maxsize=16)
+def _inflation_table(resolution: float, r_ins: float, r_inf: float, k: float) -> np.ndarray:
+    """Cost by distance in 1/16 cells: 253 within r_inscribed, decay to r_inflation, 0 after."""
+    reach = max(r_inf, r_ins)
+    d = np.arange(int(np.ceil(reach / resolution * _LUT_STEPS)) + 2) / _LUT_STEPS * resolution
+    decay = MAX_INFLATED * np.exp(-k * np.maximum(d - r_ins, 0.0))
+    cost = np.where(d <= r_inf, decay, 0.0).astype(np.uint8)
+    cost[d <= r_ins] = INSCRIBED
+    cost[-1] = 0  # the last entry stands for every distance beyond the reach
+    return cost
+
+
 def inflate(lethal: np.ndarray, params: CostmapParams) -> np.ndarray:
     """Inflation costs (uint8) for a boolean lethal mask, as costmap_2d's inflation layer."""
     if not lethal.any():
         return np.zeros(lethal.shape, np.uint8)
     free = np.where(lethal, 0, 1).astype(np.uint8)
-    dist = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) * params.resolution
-    r_ins = params.inscribed_radius
-    decay = MAX_INFLATED * np.exp(-params.cost_scaling_factor * (dist - r_ins))
-    cost = np.where(dist <= params.inflation_radius, decay, 0.0).astype(np.uint8)
-    cost[dist <= r_ins] = INSCRIBED
+    dist = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)  # exact, in cells
+    table = _inflation_table(
+        params.resolution,
+        params.inscribed_radius,
+        params.inflation_radius,
+        params.cost_scaling_factor,
+    )
+    idx = np.minimum((dist * _LUT_STEPS).astype(np.int32), len(table) - 1)
+    cost = table[idx]
     cost[lethal] = LETHAL
     return cost
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
 from pydantic import BaseModel, Field
 
 from common.geometry import wrap_angle
@@ -23,8 +22,8 @@ class DriveLimits(BaseModel):
 
     def clip_command(self, v: float, w: float) -> tuple[float, float]:
         return (
-            float(np.clip(v, self.v_min, self.v_max)),
-            float(np.clip(w, -self.w_max, self.w_max)),
+            min(max(float(v), self.v_min), self.v_max),
+            min(max(float(w), -self.w_max), self.w_max),
         )
 
     def ramp(
@@ -34,8 +33,9 @@ class DriveLimits(BaseModel):
         v_cmd, w_cmd = self.clip_command(v_cmd, w_cmd)
         braking = abs(v_cmd) < abs(v) and v_cmd * v >= 0
         dv_max = (self.dec_v if braking else self.acc_v) * dt
-        v_new = v + float(np.clip(v_cmd - v, -dv_max, dv_max))
-        w_new = w + float(np.clip(w_cmd - w, -self.acc_w * dt, self.acc_w * dt))
+        dw_max = self.acc_w * dt  # plain min/max: np.clip costs ~10x more on scalars
+        v_new = v + min(max(v_cmd - v, -dv_max), dv_max)
+        w_new = w + min(max(w_cmd - w, -dw_max), dw_max)
         return v_new, w_new
 
 

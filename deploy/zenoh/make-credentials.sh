@@ -149,7 +149,7 @@ service_rules() { # name "subscribed topics" published-topic
 // Everything not allowed below is denied.
 {
   mode: "router",
-  listen: { endpoints: ["tcp/[::]:7447"] },
+  listen: { endpoints: ["tcp/0.0.0.0:7447"] },
   scouting: { multicast: { enabled: false } },
   transport: { auth: { usrpwd: { dictionary_file: "$dictionary" } } },
   access_control: {

@@ -6,8 +6,11 @@ Both agents run here against the same edge (costmap, waypoint, inference; no map
 
 - native: a simulated robot (`SimRobot`) as the driver; the round trip is from a scan's
   stamp to the `apply` of the command answering it.
-- ros2: a node publishes `scan` and `odom` (fixed pose) and times each Twist on `cmd_vel`;
-  the agent runs the ROS 2 driver. The round trip adds DDS in, the driver, and DDS out.
+- ros2: a node publishes `scan` and `odom` and times each Twist on `cmd_vel`; the agent
+  runs the ROS 2 driver. The round trip adds DDS in, the driver, and DDS out.
+
+Both robots stay at one pose (commands are timed, not executed) and send the same scan, so
+the edge does the same work for each.
 
 The agents' control loops are kept quiet (no periodic ticks, status or goal re-sends), so
 every command applied answers exactly one scan and pairs with it. `zenoh_leg` is the
@@ -56,6 +59,10 @@ def run(args) -> dict:
         figures |= _percentiles(f"{name}_round_trip", timed)
         figures |= _percentiles(f"{name}_zenoh_leg", zenoh_leg[args.warmup :])
         figures[f"{name}_unanswered"] = sent - len(round_trips)
+        # Outside the Zenoh leg: the control step and apply; for ros2 also DDS in and out.
+        figures[f"{name}_outside_zenoh_ms_p50"] = round(
+            figures[f"{name}_round_trip_ms_p50"] - figures[f"{name}_zenoh_leg_ms_p50"], 3
+        )
     figures["ros2_extra_ms_p50"] = round(
         figures["ros2_round_trip_ms_p50"] - figures["native_round_trip_ms_p50"], 3
     )
@@ -163,7 +170,8 @@ def _ros_messages(scan_type, odom_type):
 
 
 def _timed_driver(robot):
-    """A simulated robot that notes when each scan was taken and each command applied."""
+    """A simulated robot held still that notes when each scan was taken and each command
+    applied."""
     from robot_agent.drivers.base import Driver
 
     class TimedDriver(Driver):
@@ -181,8 +189,7 @@ def _timed_driver(robot):
             return robot.read_odom()
 
         def apply(self, v: float, w: float, state: str) -> None:
-            robot.apply(v, w, state)
-            self.applied.append(time.monotonic())
+            self.applied.append(time.monotonic())  # not executed: the pose stays POSE
 
     return TimedDriver()
 

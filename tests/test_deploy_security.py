@@ -1,0 +1,373 @@
+"""deploy/zenoh/router-secure.json5 enforced by a real Zenoh router on loopback.
+
+The router is the shipped config (robots r1..r3) with two settings replaced: a free listen
+port and a test credentials file. Clients are the shipped templates (client-robot.json5,
+client-service.json5) with the endpoint and a user's credentials filled in.
+
+What a denial looks like in Zenoh 1.10, determined here: a client without (valid)
+credentials cannot open a session at all (zenoh.open raises ZError: the router refuses the
+transport); a peer-mode session without credentials opens but never links to the router.
+An authenticated client whose message the access control denies gets no error: the message
+is dropped at the router, so a denial is asserted as "not received within NOT_RECEIVED_S"
+next to an allowed control that is received in the same test.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import shutil
+import subprocess
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack
+from pathlib import Path
+
+import json5
+import pytest
+import zenoh
+from netutil import loopback_endpoint
+
+from common import keys
+from common.keys import Topic
+from common.transport import is_connected, wait_until
+
+ROOT = Path(__file__).resolve().parents[1]
+ZENOH_DIR = ROOT / "deploy" / "zenoh"
+ROUTER_SECURE = ZENOH_DIR / "router-secure.json5"
+MAKE_CREDENTIALS = ZENOH_DIR / "make-credentials.sh"
+SHIPPED_ROBOTS = ("r1", "r2", "r3")
+PASSWORDS = {
+    user: f"test-{user}-pw"
+    for user in (*SHIPPED_ROBOTS, "costmap", "waypoint", "inference", "ops", "router", "sim")
+}
+WAIT_S = 5.0  # an allowed message arrives well within this
+NOT_RECEIVED_S = 1.5  # a denied one has not arrived after this
+SETTLE_S = 0.3  # declarations reach the router and the other clients
+
+
+# --- router and clients ---------------------------------------------------------------------
+
+
+def router_config(path: Path, endpoint: str, dictionary: Path) -> zenoh.Config:
+    config = zenoh.Config.from_file(str(path))
+    config.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    config.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(dictionary)))
+    return config
+
+
+def client_config(
+    endpoint: str,
+    user: str | None,
+    password: str | None = None,
+    template: str = "client-service.json5",
+    mode: str = "client",
+) -> zenoh.Config:
+    config = zenoh.Config.from_file(str(ZENOH_DIR / template))
+    config.insert_json5("mode", json.dumps(mode))
+    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    config.insert_json5("connect/timeout_ms", "3000")
+    if mode == "peer":
+        config.insert_json5("listen/endpoints", "[]")
+    config.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+    config.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+    return config
+
+
+@pytest.fixture(scope="module")
+def router(tmp_path_factory) -> Iterator[str]:
+    """Endpoint of a router running the shipped router-secure.json5."""
+    dictionary = tmp_path_factory.mktemp("secure") / "credentials.txt"
+    dictionary.write_text("".join(f"{user}:{pw}\n" for user, pw in PASSWORDS.items()))
+    endpoint = loopback_endpoint()
+    session = zenoh.open(router_config(ROUTER_SECURE, endpoint, dictionary))
+    try:
+        yield endpoint
+    finally:
+        session.close()
+
+
+@pytest.fixture
+def login(router) -> Iterator[Callable[[str], zenoh.Session]]:
+    """`login(user)`: a new client session with that user's credentials, closed after."""
+    with ExitStack() as stack:
+
+        def open_as(user: str) -> zenoh.Session:
+            template = "client-robot.json5" if user in SHIPPED_ROBOTS else "client-service.json5"
+            session = zenoh.open(client_config(router, user, PASSWORDS[user], template))
+            stack.callback(session.close)
+            return session
+
+        yield open_as
+
+
+class Inbox:
+    """Every key one subscriber has received, kept."""
+
+    def __init__(self, session: zenoh.Session, key_expr: str):
+        self._seen: set[str] = set()
+        self._changed = threading.Condition()
+        self.subscriber = session.declare_subscriber(key_expr, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        with self._changed:
+            self._seen.add(str(sample.key_expr))
+            self._changed.notify_all()
+
+    def wait_for(self, key: str, timeout_s: float = WAIT_S) -> bool:
+        """Whether `key` has arrived, waiting up to `timeout_s` for it."""
+        with self._changed:
+            return self._changed.wait_for(lambda: key in self._seen, timeout_s)
+
+    def received(self) -> set[str]:
+        """Every key received so far."""
+        with self._changed:
+            return set(self._seen)
+
+
+def put_for(session: zenoh.Session, key: str, duration_s: float = NOT_RECEIVED_S) -> None:
+    """Put on `key` every 0.1 s for `duration_s`, through a declared publisher."""
+    publisher = session.declare_publisher(key)
+    try:
+        deadline = time.monotonic() + duration_s
+        while time.monotonic() < deadline:
+            publisher.put(b"payload")
+            time.sleep(0.1)
+    finally:
+        publisher.undeclare()
+
+
+def scan(robot: str) -> str:
+    return keys.robot_key(robot, Topic.SCAN)
+
+
+def cmd_vel(robot: str) -> str:
+    return keys.robot_key(robot, Topic.CMD_VEL)
+
+
+# --- authentication -------------------------------------------------------------------------
+
+
+def test_a_client_without_credentials_cannot_open_a_session(router):
+    with pytest.raises(zenoh.ZError, match="Unable to connect"):
+        zenoh.open(client_config(router, None))
+    # control: the same config with a robot's credentials opens and links to the router
+    with zenoh.open(client_config(router, "r1", PASSWORDS["r1"])) as session:
+        assert is_connected(session)
+
+
+def test_a_wrong_password_cannot_open_a_session(router):
+    with pytest.raises(zenoh.ZError, match="Unable to connect"):
+        zenoh.open(client_config(router, "r1", PASSWORDS["r2"]))
+    with pytest.raises(zenoh.ZError, match="Unable to connect"):
+        zenoh.open(client_config(router, "intruder", "whatever"))
+
+
+def test_a_peer_without_credentials_never_links_nor_delivers(router, login):
+    inbox = Inbox(login("costmap"), keys.robot_wildcard(Topic.SCAN))
+    with zenoh.open(client_config(router, None, mode="peer")) as anonymous:
+        deadline = time.monotonic() + NOT_RECEIVED_S
+        assert not wait_until(lambda: is_connected(anonymous), deadline)
+        anonymous.put(scan("r1"), b"forged")
+        assert not inbox.wait_for(scan("r1"), NOT_RECEIVED_S)
+    # control: the same subscriber gets r1's own scan
+    robot = login("r1")
+    time.sleep(SETTLE_S)
+    put_for(robot, scan("r1"), 0.5)
+    assert inbox.wait_for(scan("r1"))
+
+
+# --- what a robot may publish ---------------------------------------------------------------
+
+
+def test_a_robot_cannot_publish_another_robots_scan(login):
+    inbox = Inbox(login("costmap"), keys.robot_wildcard(Topic.SCAN))
+    r1 = login("r1")
+    time.sleep(SETTLE_S)
+    put_for(r1, scan("r2"))
+    put_for(r1, scan("r1"), 0.5)  # control, after the denied attempt
+    assert inbox.wait_for(scan("r1"))
+    assert inbox.received() == {scan("r1")}
+
+
+@pytest.mark.parametrize("victim", ["r1", "r2"], ids=["own", "other"])
+def test_a_robot_cannot_publish_any_cmd_vel(login, victim):
+    robot_inbox = Inbox(login(victim), cmd_vel(victim))
+    observer = Inbox(login("ops"), keys.robot_wildcard(Topic.CMD_VEL))
+    r1 = login("r1")
+    time.sleep(SETTLE_S)
+    put_for(r1, cmd_vel(victim))
+    assert robot_inbox.received() == set()
+    assert observer.received() == set()
+    # control: the inference service's command on the same key reaches both
+    put_for(login("inference"), cmd_vel(victim), 0.5)
+    assert robot_inbox.wait_for(cmd_vel(victim))
+    assert observer.wait_for(cmd_vel(victim))
+
+
+def test_a_robot_cannot_hold_another_robots_liveliness_token(login):
+    tokens: queue.Queue[str] = queue.Queue()
+    login("costmap").liveliness().declare_subscriber(
+        keys.robot_alive_wildcard(), lambda sample: tokens.put(str(sample.key_expr))
+    )
+    r1 = login("r1")
+    time.sleep(SETTLE_S)
+    r1.liveliness().declare_token(keys.robot_alive_key("r2"))
+    r1.liveliness().declare_token(keys.robot_alive_key("r1"))  # control
+    seen = set()
+    deadline = time.monotonic() + NOT_RECEIVED_S
+    while (remaining := deadline - time.monotonic()) > 0:
+        try:
+            seen.add(tokens.get(timeout=remaining))
+        except queue.Empty:
+            break
+    assert seen == {keys.robot_alive_key("r1")}
+
+
+# --- what a robot may receive ---------------------------------------------------------------
+
+
+def test_a_robot_cannot_subscribe_to_another_robots_cmd_vel(login):
+    own = Inbox(login("r1"), cmd_vel("r1"))
+    snooping = Inbox(login("r1"), cmd_vel("r2"))
+    wildcard = Inbox(login("r1"), keys.robot_wildcard(Topic.CMD_VEL))
+    r2 = Inbox(login("r2"), cmd_vel("r2"))
+    inference = login("inference")
+    time.sleep(SETTLE_S)
+    put_for(inference, cmd_vel("r2"), 0.5)
+    put_for(inference, cmd_vel("r1"), 0.5)
+    assert r2.wait_for(cmd_vel("r2")), "control: r2 gets its own command"
+    assert own.wait_for(cmd_vel("r1")), "control: r1 gets its own command"
+    assert not snooping.wait_for(cmd_vel("r2"), NOT_RECEIVED_S)
+    assert wildcard.received() == set()
+
+
+def test_a_robot_cannot_read_another_robots_scans(login):
+    snooping = Inbox(login("r1"), scan("r2"))
+    costmap = Inbox(login("costmap"), keys.robot_wildcard(Topic.SCAN))
+    time.sleep(SETTLE_S)
+    put_for(login("r2"), scan("r2"))
+    assert costmap.wait_for(scan("r2")), "control: the costmap service gets r2's scan"
+    assert snooping.received() == set()
+
+
+def test_a_robot_cannot_query_service_health(login):
+    health_key = keys.service_health_key("costmap", "test")
+    costmap = login("costmap")
+    costmap.declare_queryable(health_key, lambda query: query.reply(health_key, b"{}"))
+    time.sleep(SETTLE_S)
+
+    def answers(user: str) -> int:
+        replies = login(user).get(keys.service_health_wildcard(), timeout=NOT_RECEIVED_S)
+        return sum(reply.ok is not None for reply in replies)
+
+    assert answers("r1") == 0
+    assert answers("ops") == 1  # control
+
+
+# --- what the services may do ---------------------------------------------------------------
+
+
+def test_only_the_inference_service_may_publish_commands(login):
+    robot = Inbox(login("r1"), cmd_vel("r1"))
+    time.sleep(SETTLE_S)
+    for service in ("costmap", "waypoint"):
+        put_for(login(service), cmd_vel("r1"), 0.7)
+    assert robot.received() == set()
+    put_for(login("inference"), cmd_vel("r1"), 0.5)
+    assert robot.wait_for(cmd_vel("r1"))
+
+
+def test_a_service_cannot_publish_robot_sensor_data(login):
+    costmap = Inbox(login("costmap"), keys.robot_wildcard(Topic.SCAN))
+    time.sleep(SETTLE_S)
+    for service in ("inference", "waypoint"):
+        put_for(login(service), scan("r2"), 0.7)
+    put_for(login("r1"), scan("r1"), 0.5)  # control
+    assert costmap.wait_for(scan("r1"))
+    assert costmap.received() == {scan("r1")}
+
+
+def test_the_sim_user_acts_only_as_sim_robots(login):
+    costmap = Inbox(login("costmap"), keys.robot_wildcard(Topic.SCAN))
+    sim = login("sim")
+    time.sleep(SETTLE_S)
+    put_for(sim, scan("r1"))
+    put_for(sim, scan("sim-3f2a9c1d7e4b"), 0.5)
+    assert costmap.wait_for(scan("sim-3f2a9c1d7e4b"))
+    assert costmap.received() == {scan("sim-3f2a9c1d7e4b")}
+
+
+# --- make-credentials.sh --------------------------------------------------------------------
+
+needs_bash = pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
+
+
+def make_credentials(out: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        ["bash", str(MAKE_CREDENTIALS), "-o", str(out), *args],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=False,
+    )
+
+
+def read_credentials(path: Path) -> dict[str, str]:
+    return dict(line.split(":", 1) for line in path.read_text().splitlines())
+
+
+@needs_bash
+def test_the_shipped_router_secure_is_what_the_script_generates(tmp_path):
+    assert make_credentials(tmp_path, "3").returncode == 0
+    assert (tmp_path / "router-secure.json5").read_text() == ROUTER_SECURE.read_text()
+
+
+@needs_bash
+def test_generated_credentials_work_and_survive_adding_a_robot(tmp_path):
+    result = make_credentials(tmp_path, "-d", str(tmp_path / "credentials.txt"), "2")
+    assert result.returncode == 0, result.stderr
+    first = read_credentials(tmp_path / "credentials.txt")
+    assert set(first) == {"r1", "r2", "costmap", "waypoint", "inference", "ops", "router", "sim"}
+    assert len(set(first.values())) == len(first), "one random password each"
+    assert all(len(pw) >= 24 for pw in first.values())
+    assert os.stat(tmp_path / "credentials.txt").st_mode & 0o077 == 0
+    assert set(json5.loads((tmp_path / "clients" / "r1.json5").read_text())) >= {"transport"}
+
+    result = make_credentials(tmp_path, "-d", str(tmp_path / "credentials.txt"), "r1", "r2", "x9")
+    assert result.returncode == 0, result.stderr
+    second = read_credentials(tmp_path / "credentials.txt")
+    assert {user: second[user] for user in first} == first, "existing users keep passwords"
+    assert "x9" in second
+
+    # The generated router config, credentials and client config work together, for x9 too.
+    endpoint = loopback_endpoint()
+    config = zenoh.Config.from_file(str(tmp_path / "router-secure.json5"))
+    config.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    with zenoh.open(config), ExitStack() as stack:
+
+        def client(user: str) -> zenoh.Session:
+            generated = zenoh.Config.from_file(str(tmp_path / "clients" / f"{user}.json5"))
+            generated.insert_json5("connect/endpoints", json.dumps([endpoint]))
+            return stack.enter_context(zenoh.open(generated))
+
+        costmap = Inbox(client("costmap"), keys.robot_wildcard(Topic.SCAN))
+        x9 = client("x9")
+        time.sleep(SETTLE_S)
+        put_for(x9, scan("r1"))
+        put_for(x9, scan("x9"), 0.5)
+        assert costmap.wait_for(scan("x9"))
+        assert costmap.received() == {scan("x9")}
+
+
+@needs_bash
+@pytest.mark.parametrize(
+    "ids", [["costmap"], ["r/1"], ["sim-7"], ["r1", "r1"], ["robots"], ["0"]], ids=str
+)
+def test_the_script_rejects_unusable_robot_ids(tmp_path, ids):
+    result = make_credentials(tmp_path, *ids)
+    assert result.returncode == 2
+    assert "error" in result.stderr
+    assert not (tmp_path / "credentials.txt").exists()
