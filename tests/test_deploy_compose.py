@@ -545,9 +545,7 @@ def test_the_example_credentials_are_obviously_fake():
 
 def test_the_image_is_python_311_slim_with_cpu_torch_at_the_project_pin():
     instructions = dockerfile_instructions()
-    args = dict(
-        a.split("=", 1) for i, a in instructions if i == "ARG" and "=" in a
-    )
+    args = dict(a.split("=", 1) for i, a in instructions if i == "ARG" and "=" in a)
     froms = [a for i, a in instructions if i == "FROM"]
     assert {interpolate(f.split()[0], args) for f in froms} == {"python:3.11-slim"}
     dependencies = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]

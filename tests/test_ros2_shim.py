@@ -359,3 +359,32 @@ def test_agent_command_runs_the_ros2_driver_with_ros_args_from_the_environment(m
     assert all(m.header.frame_id == "base_footprint" for m in stamped)
     assert all(m.twist.linear.x == 0.0 and m.twist.angular.z == 0.0 for m in stamped)
     assert stamped[-1].header.stamp.sec > 0
+
+
+def test_scans_wait_for_fresh_odometry_and_a_fast_lidar_is_brought_down_to_the_scan_rate():
+    with spinning_node("test_sensors") as node:
+        driver = Ros2Driver("r1", {"scan_rate_hz": 5.0, "max_odom_age_s": 0.3})
+        try:
+            scans = node.create_publisher(LaserScan, "scan", qos_profile_sensor_data)
+            odoms = node.create_publisher(Odometry, "odom", 10)
+            assert wait_until(
+                lambda: scans.get_subscription_count() and odoms.get_subscription_count(),
+                deadline(),
+            )
+            scan = LaserScan(angle_increment=0.1, range_max=8.0, ranges=[1.0])
+            scans.publish(scan)
+            assert driver.read_scan(0.3) is None, "forwarded without odometry"
+            odoms.publish(Odometry())
+            time.sleep(0.4)
+            scans.publish(scan)
+            assert driver.read_scan(0.3) is None, "forwarded with stale odometry"
+
+            forwarded, end = 0, deadline(1.0)
+            while time.monotonic() < end:  # a 20 Hz LiDAR with fresh odometry
+                odoms.publish(Odometry())
+                scans.publish(scan)
+                time.sleep(0.05)
+                forwarded += driver.read_scan(0.0) is not None
+            assert 4 <= forwarded <= 6
+        finally:
+            driver.close()

@@ -11,7 +11,7 @@ RViz's "2D Goal Pose" tool sends), and publishes every command the agent applies
 The node spins on its own thread with its own rclpy context, so several nodes can live in
 one process. A scan is stamped with the robot's monotonic clock when it arrives (the
 clock the watchdog measures command ages on); its header stamp is kept as `ros_stamp`.
-Scans are paired with the newest odometry and none is forwarded before odometry came.
+Scans are paired with the newest odometry, and held back while there is none fresh.
 
 `apply` publishes what it is given on every call: when the edge goes quiet the agent's
 watchdog brakes to zero and the robot's base keeps receiving zero Twists at the control
@@ -31,7 +31,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any
 
 # Fast DDS is the middleware the `ros2` extra installs; a user's own choice wins. Set
-# before rclpy loads, which reads it once.
+# before rclpy loads a middleware, which happens once per process.
 os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
 
 try:
@@ -41,6 +41,7 @@ try:
     from rclpy.node import Node
     from rclpy.parameter import Parameter
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from rclpy.signals import SignalHandlerOptions
 except ImportError as err:  # the CLI turns this into its `pip install .[ros2]` hint
     raise ImportError(
         f"rclpy cannot be loaded ({err}). With the PyPI wheels, start Python from the "
@@ -65,6 +66,7 @@ SPIN_TIMEOUT_S = 0.1  # how often the spin thread looks at the stop flag
 # A scan is forwarded once this fraction of the period has passed: a 5 Hz LiDAR's jitter
 # must not halve the rate, a 10 Hz one is halved.
 RATE_TOLERANCE = 0.9
+WARNING_INTERVAL_S = 5.0  # a condition that lasts logs once per interval
 
 
 def _param(default: Any, doc: str) -> Any:
@@ -86,6 +88,7 @@ class DriverParams:
     laser_y: float = _param(0.0, "LiDAR position in the base frame, m.")
     laser_yaw: float = _param(0.0, "LiDAR heading in the base frame, rad.")
     scan_rate_hz: float = _param(5.0, "Forward at most this many scans a second (0: all).")
+    max_odom_age_s: float = _param(0.5, "Hold scans back while the odometry is older, s.")
     scan_reliability: str = _param("best_effort", "Scan QoS: best_effort or reliable.")
     scan_depth: int = _param(5, "Scan QoS history depth (keep last).")
     odom_reliability: str = _param("best_effort", "Odometry QoS: best_effort or reliable.")
@@ -148,7 +151,11 @@ class Ros2Driver(Driver):
         self.robot_id = robot_id
         self._context = Context()
         rclpy.init(
-            args=[node_name, "--ros-args", *ros_args], context=self._context, domain_id=domain_id
+            args=[node_name, "--ros-args", *ros_args],
+            context=self._context,
+            domain_id=domain_id,
+            # Ctrl-C is the agent's to handle: it stops the robot through this node first.
+            signal_handler_options=SignalHandlerOptions.NO,
         )
         try:
             self.node = Node(
@@ -161,13 +168,13 @@ class Ros2Driver(Driver):
         except BaseException:
             rclpy.try_shutdown(context=self._context)
             raise
-        self._changed = threading.Condition()  # guards everything below, notified per scan
+        self._changed = threading.Condition()  # frame, counters, odometry, goal; per scan
         self._frame: RosSensorFrame | None = None
         self._frames_made = self._frames_read = 0
         self._last_forwarded = -float("inf")
         self._odom: OdomReading | None = None
         self._goal: GoalPose | None = None
-        self._warned_no_odom = False
+        self._warned_at = -float("inf")
         self._publish_lock = threading.Lock()  # apply vs close
         self._status_state: str | None = None
         self._status_sent_at = -float("inf")
@@ -203,11 +210,14 @@ class Ros2Driver(Driver):
         ranges = convert.scan_ranges(msg)
         geometry = convert.scan_geometry(msg, self.params.mount)
         with self._changed:
-            if self._odom is None:
-                self._warn_no_odom()
+            odom = self._odom
+            if odom is None or now - odom.stamp > self.params.max_odom_age_s:
+                # A scan placed at a stale pose would draw obstacles in the wrong place;
+                # without scans no commands come and the watchdog stops the robot.
+                self._warn_odometry(odom, now)
                 return
             self._frame = RosSensorFrame(
-                now, ranges, geometry, self._odom, convert.seconds(msg.header.stamp)
+                now, ranges, geometry, odom, convert.seconds(msg.header.stamp)
             )
             self._frames_made += 1
             self._last_forwarded = now
@@ -233,14 +243,17 @@ class Ros2Driver(Driver):
                 odom_frame,
             )
 
-    def _warn_no_odom(self) -> None:
-        if not self._warned_no_odom:
-            self._warned_no_odom = True
-            log.warning(
-                "robot %s: scans arrive but no odometry on %s yet; holding them back",
-                self.robot_id,
-                self.node.resolve_topic_name(self.params.odom_topic),
-            )
+    def _warn_odometry(self, odom: OdomReading | None, now: float) -> None:
+        if now - self._warned_at < WARNING_INTERVAL_S:
+            return
+        self._warned_at = now
+        age = "none yet" if odom is None else f"the last is {now - odom.stamp:.2f} s old"
+        log.warning(
+            "robot %s: scans held back: no fresh odometry on %s (%s)",
+            self.robot_id,
+            self.node.resolve_topic_name(self.params.odom_topic),
+            age,
+        )
 
     def _spin(self) -> None:
         while self._context.ok() and not self._closed:

@@ -15,4 +15,5 @@ BENCHES: dict[str, str] = {
     "train": "sacplanner.benchmarks.train_bench",
     "policy": "sacplanner.benchmarks.policy_bench",
     "planners": "sacplanner.benchmarks.planners_bench",
+    "latency": "sacplanner.benchmarks.latency_bench",
 }

@@ -1,20 +1,22 @@
 """The ROS 2 shim's extra latency: /scan published -> /cmd_vel received, through the agent and
 the edge, against the Zenoh-native agent's scan -> applied command, in one run on one edge.
 
-Both agents run here against the same edge (costmap, waypoint, inference; no map) on
-127.0.0.1, one after the other, at 5 Hz with a goal 8 m ahead in an empty room:
+Both agents run against the same edge (costmap, waypoint, inference; no map) on 127.0.0.1,
+one after the other, at 5 Hz with a goal 8 m ahead in an empty room. Both robots stay at
+one pose (commands are timed, not executed) and send the same scan, so the edge does the
+same work for each.
 
-- native: a simulated robot (`SimRobot`) as the driver; the round trip is from a scan's
+- native: a simulated robot (`SimRobot`) as the driver; the round trip runs from a scan's
   stamp to the `apply` of the command answering it.
 - ros2: a node publishes `scan` and `odom` and times each Twist on `cmd_vel`; the agent
-  runs the ROS 2 driver. The round trip adds DDS in, the driver, and DDS out.
-
-Both robots stay at one pose (commands are timed, not executed) and send the same scan, so
-the edge does the same work for each.
+  runs the ROS 2 driver. The round trip runs from publishing a scan to receiving the Twist.
+  Each scan is also timed where it enters and leaves the agent (the driver's arrival stamp,
+  and `apply`). What lies outside those two times, DDS in plus DDS out, is `ros2_shim`:
+  the shim's own latency, per scan. The part between them is the same agent and edge
+  path the native agent takes (`ros2_agent_path`).
 
 The agents' control loops are kept quiet (no periodic ticks, status or goal re-sends), so
-every command applied answers exactly one scan and pairs with it. `zenoh_leg` is the
-agent's own figure (scan stamp -> command arrival), in each run.
+every command applied answers exactly one scan and pairs with it.
 """
 
 from __future__ import annotations
@@ -50,128 +52,82 @@ def run(args) -> dict:
 
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
     zenoh = ZenohSettings(listen=[endpoint])
+    scans = args.warmup + args.scans
     with _serving_edge(EdgeSettings(zenoh=zenoh, instance="bench", planner=args.planner)):
-        native = _native(endpoint, args.scans + args.warmup)
-        ros2 = _ros2(endpoint, args.scans + args.warmup)
+        native_scans, native_applied = _native(endpoint, scans)
+        ros2 = _ros2(endpoint, scans)
+    native = _chain(native_scans, native_applied)[args.warmup :]
+    timed = _chain(*ros2)[args.warmup :]
     figures: dict[str, object] = {"scans": args.scans, "planner": args.planner}
-    for name, (round_trips, zenoh_leg, sent) in (("native", native), ("ros2", ros2)):
-        timed = round_trips[args.warmup :]
-        figures |= _percentiles(f"{name}_round_trip", timed)
-        figures |= _percentiles(f"{name}_zenoh_leg", zenoh_leg[args.warmup :])
-        figures[f"{name}_unanswered"] = sent - len(round_trips)
-        # Outside the Zenoh leg: the control step and apply; for ros2 also DDS in and out.
-        figures[f"{name}_outside_zenoh_ms_p50"] = round(
-            figures[f"{name}_round_trip_ms_p50"] - figures[f"{name}_zenoh_leg_ms_p50"], 3
-        )
-    figures["ros2_extra_ms_p50"] = round(
-        figures["ros2_round_trip_ms_p50"] - figures["native_round_trip_ms_p50"], 3
+    figures |= _percentiles("native_round_trip", [e[-1] - e[0] for e in native])
+    figures |= _percentiles("ros2_round_trip", [e[-1] - e[0] for e in timed])
+    figures |= _percentiles("ros2_agent_path", [applied - came for _, came, applied, _ in timed])
+    figures |= _percentiles(
+        "ros2_shim", [(came - sent) + (got - applied) for sent, came, applied, got in timed]
     )
+    figures["native_unanswered"] = args.scans - len(native)
+    figures["ros2_unanswered"] = args.scans - len(timed)
     figures["load_avg_1m"] = round(os.getloadavg()[0], 2)
     return figures
 
 
 # -- the two agents --------------------------------------------------------------------------
-def _native(endpoint: str, scans: int) -> tuple[list[float], list[float], int]:
+def _native(endpoint: str, scans: int) -> tuple[list[float], list[float]]:
+    """Scan stamps and apply times of the Zenoh-native agent."""
     from robot_agent.agent import RobotAgent
     from robot_agent.drivers.sim import SimWorld
 
     with SimWorld(_empty_room(), {"native": (POSE, None)}) as sim:
-        driver = _timed_driver(sim.robot("native"))
-        with RobotAgent("native", driver, _quiet_settings(endpoint)) as agent:
+        driver = _timed(sim.robot("native"), execute=False)
+        with RobotAgent("native", driver, _quiet_settings(endpoint)):
             _send_goal_until_answered(endpoint, "native", lambda: bool(driver.applied))
-            driver.scans.clear()
+            start = len(driver.scans)
             time.sleep(scans / RATE_HZ + 0.5)
-            sent, applied = list(driver.scans), list(driver.applied)
-            latencies = list(agent.metrics.latencies)
-    return _pair(sent[:scans], applied), _ms(latencies), min(scans, len(sent))
+            return driver.scans[start : start + scans], list(driver.applied)
 
 
-def _ros2(endpoint: str, scans: int) -> tuple[list[float], list[float], int]:
-    import rclpy
+def _ros2(endpoint: str, scans: int) -> tuple[list[float], ...]:
+    """Publish, arrival, apply and Twist receive times of the agent on the ROS 2 driver."""
     from geometry_msgs.msg import Twist
     from nav_msgs.msg import Odometry
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.node import Node
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import LaserScan
 
     from robot_agent.agent import RobotAgent
     from robot_agent.drivers.ros2 import Ros2Driver
 
-    context = Context()
-    rclpy.init(args=["bench_robot"], context=context)
-    node = Node("bench_robot", context=context)
-    twists: list[float] = []
-    node.create_subscription(Twist, "cmd_vel", lambda _msg: twists.append(time.monotonic()), 10)
-    scan_pub = node.create_publisher(LaserScan, "scan", qos_profile_sensor_data)
-    odom_pub = node.create_publisher(Odometry, "odom", 10)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
-    driver = Ros2Driver("ros2")
-    scan, odom = _ros_messages(LaserScan, Odometry)
-    stop = threading.Event()
+    received: list[float] = []
     published: list[float] = []
+    with _spinning_node("bench_robot") as node:
+        node.create_subscription(
+            Twist, "cmd_vel", lambda _msg: received.append(time.monotonic()), 10
+        )
+        scan_pub = node.create_publisher(LaserScan, "scan", qos_profile_sensor_data)
+        odom_pub = node.create_publisher(Odometry, "odom", 10)
+        scan, odom = _ros_messages(LaserScan, Odometry)
 
-    def publish_at_rate() -> None:
-        next_at = time.monotonic()
-        while not stop.wait(max(0.0, next_at - time.monotonic())):
+        def publish() -> None:
             odom.header.stamp = scan.header.stamp = node.get_clock().now().to_msg()
             odom_pub.publish(odom)  # first: the driver pairs the scan with it
             published.append(time.monotonic())
             scan_pub.publish(scan)
-            next_at += 1.0 / RATE_HZ
 
-    publisher = threading.Thread(target=publish_at_rate, daemon=True)
-    try:
-        publisher.start()
-        with RobotAgent("ros2", driver, _quiet_settings(endpoint)) as agent:
-            _send_goal_until_answered(endpoint, "ros2", lambda: bool(twists))
-            start = len(published)
-            time.sleep(scans / RATE_HZ + 0.5)
-            sent, received = published[start : start + scans], list(twists)
-            latencies = list(agent.metrics.latencies)
-    finally:
-        stop.set()
-        publisher.join()
-        driver.close()
-        executor.shutdown()
-        spinner.join()
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
-    return _pair(sent, received), _ms(latencies), len(sent)
+        ros_driver = Ros2Driver("ros2")
+        driver = _timed(ros_driver, execute=True)
+        try:
+            with _at_rate(publish), RobotAgent("ros2", driver, _quiet_settings(endpoint)):
+                _send_goal_until_answered(endpoint, "ros2", lambda: bool(received))
+                start = len(published)
+                time.sleep(scans / RATE_HZ + 0.5)
+                timed = published[start : start + scans]
+                return timed, list(driver.scans), list(driver.applied), list(received)
+        finally:
+            ros_driver.close()
 
 
-def _ros_messages(scan_type, odom_type):
-    """A scan of the empty room from POSE (sim.lidar) and the odometry there."""
-    from robot_agent.drivers import ros2_convert as convert
-    from sim.lidar import Lidar
-
-    world = _empty_room()
-    lidar = Lidar()
-    p = lidar.params
-    ranges = lidar.cast(world.occupancy(), world.resolution, world.origin, *POSE)
-    scan = scan_type()
-    scan.header.frame_id = "base_laser"
-    scan.angle_min, scan.angle_max, scan.angle_increment = (
-        p.angle_min,
-        p.angle_max,
-        p.angle_increment,
-    )
-    scan.range_min, scan.range_max = p.range_min, p.range_max
-    scan.ranges = ranges
-    odom = odom_type()
-    odom.header.frame_id, odom.child_frame_id = "odom", "base_link"
-    odom.pose.pose.position.x, odom.pose.pose.position.y = POSE[0], POSE[1]
-    odom.pose.pose.orientation = convert.quaternion_of(POSE[2])
-    return scan, odom
-
-
-def _timed_driver(robot):
-    """A simulated robot held still that notes when each scan was taken and each command
-    applied."""
+def _timed(inner, execute: bool):
+    """`inner` as a Driver that notes each scan's stamp and each apply's time; with
+    `execute` false the commands go no further (the robot stays at its pose)."""
     from robot_agent.drivers.base import Driver
 
     class TimedDriver(Driver):
@@ -180,21 +136,71 @@ def _timed_driver(robot):
             self.applied: list[float] = []
 
         def read_scan(self, timeout: float):
-            frame = robot.read_scan(timeout)
+            frame = inner.read_scan(timeout)
             if frame is not None:
                 self.scans.append(frame.stamp)
             return frame
 
         def read_odom(self):
-            return robot.read_odom()
+            return inner.read_odom()
 
         def apply(self, v: float, w: float, state: str) -> None:
-            self.applied.append(time.monotonic())  # not executed: the pose stays POSE
+            self.applied.append(time.monotonic())
+            if execute:
+                inner.apply(v, w, state)
 
     return TimedDriver()
 
 
-# -- helpers ---------------------------------------------------------------------------------
+# -- timing ----------------------------------------------------------------------------------
+def _chain(starts: list[float], *stages: list[float]) -> list[tuple[float, ...]]:
+    """Follow each start through the stages: at each, the first event after the previous
+    one and before the next start's. Starts that lose their way are left out."""
+    chains = [(t,) for t in starts]
+    for events in stages:
+        ordered = np.sort(np.asarray(events))
+        followed = []
+        for k, chain in enumerate(chains):
+            until = chains[k + 1][-1] if k + 1 < len(chains) else np.inf
+            i = np.searchsorted(ordered, chain[-1])
+            if i < len(ordered) and ordered[i] < until:
+                followed.append((*chain, float(ordered[i])))
+        chains = followed
+    return chains
+
+
+def _percentiles(prefix: str, seconds: list[float]) -> dict[str, float]:
+    if not seconds:
+        return {f"{prefix}_ms_{q}": float("nan") for q in ("p50", "p99", "max")}
+    ms = np.asarray(seconds) * 1e3
+    return {
+        f"{prefix}_ms_p50": round(float(np.percentile(ms, 50)), 3),
+        f"{prefix}_ms_p99": round(float(np.percentile(ms, 99)), 3),
+        f"{prefix}_ms_max": round(float(ms.max()), 3),
+    }
+
+
+@contextmanager
+def _at_rate(fn: Callable[[], None]) -> Iterator[None]:
+    """Call `fn` at RATE_HZ on a thread while inside."""
+    stop = threading.Event()
+
+    def loop() -> None:
+        next_at = time.monotonic()
+        while not stop.wait(max(0.0, next_at - time.monotonic())):
+            fn()
+            next_at += 1.0 / RATE_HZ
+
+    thread = threading.Thread(target=loop, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
+
+
+# -- set-up ----------------------------------------------------------------------------------
 def _quiet_settings(endpoint: str):
     """Agent settings whose control loop wakes only on commands (see the module docstring)."""
     from common.config import AgentZenohSettings
@@ -225,31 +231,40 @@ def _send_goal_until_answered(endpoint: str, robot_id: str, answered: Callable[[
     raise RuntimeError(f"the edge never answered robot {robot_id}")
 
 
-def _pair(sent: list[float], received: list[float]) -> list[float]:
-    """Round trips, ms: for each scan, the first command received before the next scan."""
-    out = []
-    bounds = [*sent[1:], float("inf")]
-    received = np.asarray(received)
-    for t0, t1 in zip(sent, bounds, strict=True):
-        hits = received[(received >= t0) & (received < t1)]
-        if hits.size:
-            out.append((hits[0] - t0) * 1e3)
-    return out
+def _ros_messages(scan_type, odom_type):
+    """A scan of the empty room from POSE (sim.lidar) and the odometry there."""
+    from robot_agent.drivers import ros2_convert as convert
+    from sim.lidar import Lidar
+
+    world = _empty_room()
+    lidar = Lidar()
+    p = lidar.params
+    scan = scan_type()
+    scan.header.frame_id = "base_laser"
+    scan.angle_min, scan.angle_max, scan.angle_increment = (
+        p.angle_min,
+        p.angle_max,
+        p.angle_increment,
+    )
+    scan.range_min, scan.range_max = p.range_min, p.range_max
+    scan.ranges = lidar.cast(world.occupancy(), world.resolution, world.origin, *POSE)
+    odom = odom_type()
+    odom.header.frame_id, odom.child_frame_id = "odom", "base_link"
+    odom.pose.pose.position.x, odom.pose.pose.position.y = POSE[0], POSE[1]
+    odom.pose.pose.orientation = convert.quaternion_of(POSE[2])
+    return scan, odom
 
 
-def _ms(seconds: list[float]) -> list[float]:
-    return [s * 1e3 for s in seconds]
+def _empty_room():
+    """The "open" scenario's room: 12 x 8 m, walls only."""
+    from common.grid import empty_grid
+    from robot_agent.drivers.sim import OPEN_ROOM_M
+    from sim.shapes import border_walls
+    from sim.world import World
 
-
-def _percentiles(prefix: str, ms: list[float]) -> dict[str, float]:
-    if not ms:
-        return {f"{prefix}_ms_{q}": float("nan") for q in ("p50", "p99", "max")}
-    a = np.asarray(ms)
-    return {
-        f"{prefix}_ms_p50": round(float(np.percentile(a, 50)), 3),
-        f"{prefix}_ms_p99": round(float(np.percentile(a, 99)), 3),
-        f"{prefix}_ms_max": round(float(a.max()), 3),
-    }
+    grid = empty_grid(*OPEN_ROOM_M, 0.05)
+    border_walls(grid, 0.15)
+    return World(grid)
 
 
 def _private_ros_domain() -> None:
@@ -266,8 +281,32 @@ def _free_port() -> int:
 
 
 @contextmanager
+def _spinning_node(name: str):
+    """A node with a context of its own, spun on a thread while inside."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+
+    context = Context()
+    rclpy.init(args=[name], context=context)
+    node = Node(name, context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    try:
+        yield node
+    finally:
+        executor.shutdown()
+        spinner.join()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+@contextmanager
 def _serving_edge(settings) -> Iterator[None]:
-    """The edge services in a thread for the duration of a `with` block."""
+    """The edge services in a thread while inside."""
     from services.edge import run_edge
 
     stop, ready = threading.Event(), threading.Event()
@@ -280,15 +319,3 @@ def _serving_edge(settings) -> Iterator[None]:
     finally:
         stop.set()
         thread.join(10.0)
-
-
-def _empty_room():
-    """The "open" scenario's room: 12 x 8 m, walls only."""
-    from common.grid import empty_grid
-    from robot_agent.drivers.sim import OPEN_ROOM_M
-    from sim.shapes import border_walls
-    from sim.world import World
-
-    grid = empty_grid(*OPEN_ROOM_M, 0.05)
-    border_walls(grid, 0.15)
-    return World(grid)

@@ -1,0 +1,322 @@
+"""deploy/docker-compose.yml brought up without Docker: every service of the compose file as a
+local process, with the compose file's own command and environment, and two simulated robots
+that must reach their goals.
+
+What is translated, and nothing else: endpoints naming a compose service (tcp/router:7447)
+point at 127.0.0.1 on a free port; container paths of the Zenoh configs and the policy map
+to the files that the compose mounts or the Dockerfile copies; the eclipse/zenoh router is
+replaced by the project's Python router (`sacplanner router`) loaded with the same config
+file; each sim-robot replica gets its own HOSTNAME, as Docker gives each container. Services
+are stopped with the compose stop signals (SIGTERM; SIGINT for the robots).
+
+The secure variant adds docker-compose.secure.yml, after running make-credentials.sh the
+way docs/deploy.md says (into a copy of deploy/zenoh, so no secret lands in the tree).
+The inference service uses the compose default planner (sac) when the shipped policy is
+there, else sp.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+from netutil import free_tcp_port
+from test_deploy_compose import (
+    COMPOSE,
+    DEPLOY,
+    EDGE_SERVICES,
+    ROUTER,
+    SECURE,
+    SIM,
+    ZENOH_IMAGE,
+    bind_mounts,
+    host_path,
+    image_env,
+    load_compose,
+    service_argv,
+)
+
+from common import keys
+from common.codec import MessageError, decode
+from common.keys import Topic
+from common.messages import Status
+
+pytestmark = pytest.mark.timeout(120)
+
+SACPLANNER = Path(sys.executable).with_name("sacplanner")
+ROBOT_HOSTS = ("smoke1", "smoke2")  # two replicas of the scalable sim-robot service
+HEALTHY_WITHIN_S = 45.0
+GOAL_WITHIN_S = 60.0  # c1 takes about 20 s of driving with sp
+STOP_WITHIN_S = 10.0
+
+
+@dataclass
+class Process:
+    name: str
+    popen: subprocess.Popen[str]
+    log: Path
+    stop_signal: int = signal.SIGTERM
+
+    def tail(self, lines: int = 25) -> str:
+        text = self.log.read_text(errors="replace") if self.log.exists() else ""
+        return f"--- {self.name} (rc {self.popen.poll()}) ---\n" + "\n".join(
+            text.splitlines()[-lines:]
+        )
+
+
+@dataclass
+class LocalStack:
+    """The compose model's services as processes on this machine."""
+
+    model: dict[str, Any]
+    workdir: Path
+    zenoh_dir: Path = DEPLOY / "zenoh"  # what ./zenoh bind mounts come from
+    port: int = field(default_factory=free_tcp_port)
+    processes: list[Process] = field(default_factory=list)
+
+    @property
+    def endpoint(self) -> str:
+        return f"tcp/127.0.0.1:{self.port}"
+
+    # --- translation ----------------------------------------------------------------------
+
+    def rewrite_endpoints(self, text: str) -> str:
+        names = "|".join(map(re.escape, self.model["services"]))
+        return re.sub(rf"\btcp/(?:{names}):\d+", self.endpoint, text)
+
+    def mounts(self, service: dict[str, Any]) -> list[tuple[Path, Any]]:
+        zenoh_dir = (DEPLOY / "zenoh").resolve()
+        mounts = []
+        for host, target in bind_mounts(service):
+            if host.is_relative_to(zenoh_dir):
+                host = self.zenoh_dir / host.relative_to(zenoh_dir)
+            mounts.append((host, target))
+        return mounts
+
+    def environment(self, name: str, hostname: str) -> dict[str, str]:
+        service = self.model["services"][name]
+        env = {k: v for k, v in os.environ.items() if not k.startswith("SACP_")}
+        env["PATH"] = f"{SACPLANNER.parent}{os.pathsep}{env.get('PATH', '')}"
+        env["HOSTNAME"] = hostname
+        for key, value in {**image_env(), **service.get("environment", {})}.items():
+            if key == "PATH":
+                continue
+            if key.endswith(("CONFIG_FILE", "_PATH")) and value.startswith("/"):
+                value = str(host_path(value, self.mounts(service)))
+            env[key] = self.rewrite_endpoints(str(value))
+        return env
+
+    # --- processes ------------------------------------------------------------------------
+
+    def spawn(self, name: str, argv: list[str], env: dict[str, str], stop_signal: int) -> Process:
+        log = self.workdir / f"{name}.log"
+        robot = name.startswith(SIM)  # its JSON summary comes on stdout, its log on stderr
+        with log.open("w") as log_file:
+            popen = subprocess.Popen(
+                argv,
+                env=env,
+                cwd=self.workdir,
+                stdout=subprocess.PIPE if robot else log_file,
+                stderr=log_file if robot else subprocess.STDOUT,
+                text=True,
+                start_new_session=True,
+            )
+        process = Process(name, popen, log, stop_signal)
+        self.processes.append(process)
+        return process
+
+    def start_router(self) -> Process:
+        router = self.model["services"][ROUTER]
+        assert router["image"] == ZENOH_IMAGE
+        flag, container_path = router["command"]
+        assert flag == "-c"
+        mounts = self.mounts(router)
+        config = host_path(container_path, mounts)
+        text = config.read_text()
+        for host, target in mounts:  # paths inside the config (credentials) as mounted
+            text = text.replace(f'"{target}/', f'"{host}/')
+        if text != config.read_text():
+            config = self.workdir / config.name
+            config.write_text(text)
+        env = {k: v for k, v in os.environ.items() if not k.startswith("SACP_")}
+        env["SACP_ZENOH__CONFIG_FILE"] = str(config)
+        argv = [str(SACPLANNER), "router", "--listen", self.endpoint]
+        return self.spawn(ROUTER, argv, env, signal.SIGTERM)
+
+    def start_service(self, name: str) -> Process:
+        service = self.model["services"][name]
+        argv = [str(SACPLANNER), *map(self.rewrite_endpoints, service_argv(service))]
+        return self.spawn(name, argv, self.environment(name, f"smoke-{name}"), signal.SIGTERM)
+
+    def start_robot(self, hostname: str) -> Process:
+        service = self.model["services"][SIM]
+        assert service["entrypoint"] == ["/bin/sh", "-c"]
+        argv = ["/bin/sh", "-c", self.rewrite_endpoints(service["command"][0])]
+        stop = getattr(signal, service["stop_signal"])
+        return self.spawn(f"{SIM}-{hostname}", argv, self.environment(SIM, hostname), stop)
+
+    def healthcheck(self, name: str) -> int:
+        """Run the service's compose healthcheck in its environment; the exit code."""
+        test = self.model["services"][name]["healthcheck"]["test"]
+        assert test[0] == "CMD"
+        result = subprocess.run(
+            [str(SACPLANNER), *test[2:]],
+            env=self.environment(name, f"smoke-{name}-health"),
+            cwd=self.workdir,
+            capture_output=True,
+            text=True,
+            timeout=30,
+            check=False,
+        )
+        return result.returncode
+
+    def wait_healthy(self, names: tuple[str, ...], within_s: float) -> None:
+        deadline = time.monotonic() + within_s
+        pending = list(names)
+        while pending:
+            assert time.monotonic() < deadline, f"not healthy in {within_s} s: {pending}"
+            self.assert_running()
+            pending = [name for name in pending if self.healthcheck(name) != 0]
+
+    def assert_running(self) -> None:
+        dead = [p for p in self.processes if p.popen.poll() is not None]
+        assert not dead, "\n".join(p.tail() for p in dead)
+
+    def stop(self, process: Process) -> tuple[int, str]:
+        """Send the compose stop signal; (exit code, stdout) once it exited."""
+        if process.popen.poll() is None:
+            os.killpg(process.popen.pid, process.stop_signal)
+        try:
+            out, _ = process.popen.communicate(timeout=STOP_WITHIN_S)
+        except subprocess.TimeoutExpired:
+            os.killpg(process.popen.pid, signal.SIGKILL)
+            out, _ = process.popen.communicate()
+            pytest.fail(f"{process.name} did not stop within {STOP_WITHIN_S} s\n{process.tail()}")
+        return process.popen.returncode, out or ""
+
+    def kill_all(self) -> None:
+        for process in self.processes:
+            if process.popen.poll() is None:
+                os.killpg(process.popen.pid, signal.SIGKILL)
+                process.popen.communicate()
+
+
+class StatusWatch:
+    """Latest Status state of each robot, as published on sacp/robot/*/status."""
+
+    def __init__(self, session: zenoh.Session):
+        self.states: dict[str, str] = {}
+        self._changed = threading.Condition()
+        self.subscriber = session.declare_subscriber(
+            keys.robot_wildcard(Topic.STATUS), self._on_status
+        )
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        try:
+            status = decode(sample.payload, Status)
+        except MessageError:
+            return
+        with self._changed:
+            self.states[status.robot_id] = status.state
+            self._changed.notify_all()
+
+    def wait_all(self, robots: set[str], state: str, within_s: float) -> bool:
+        with self._changed:
+            return self._changed.wait_for(
+                lambda: all(self.states.get(r) == state for r in robots), within_s
+            )
+
+
+def planner_env() -> dict[str, str]:
+    """Compose variables: the default planner unless the shipped policy is missing."""
+    policy = host_path(image_env()["SACP_POLICY_PATH"], [])
+    return {} if policy.is_file() else {"SACP_PLANNER": "sp"}
+
+
+@pytest.fixture
+def secure_zenoh_dir(tmp_path) -> Path:
+    """A copy of deploy/zenoh after `make-credentials.sh 3`, as an operator would run it."""
+    zenoh_dir = tmp_path / "zenoh"
+    shutil.copytree(DEPLOY / "zenoh", zenoh_dir, ignore=shutil.ignore_patterns("clients"))
+    (zenoh_dir / "credentials.txt").unlink(missing_ok=True)
+    result = subprocess.run(
+        ["bash", str(zenoh_dir / "make-credentials.sh"), "3"],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=False,
+    )
+    assert result.returncode == 0, result.stderr
+    assert (zenoh_dir / "router-secure.json5").read_text() == (
+        DEPLOY / "zenoh" / "router-secure.json5"
+    ).read_text()
+    return zenoh_dir
+
+
+def observer_config(stack: LocalStack, secure: bool) -> zenoh.Config:
+    if secure:  # an operator's read-only tools: user ops
+        config = zenoh.Config.from_file(str(stack.zenoh_dir / "clients" / "ops.json5"))
+    else:
+        config = zenoh.Config.from_file(str(stack.zenoh_dir / "client.json5"))
+    config.insert_json5("connect/endpoints", json.dumps([stack.endpoint]))
+    return config
+
+
+def run_stack(model: dict[str, Any], workdir: Path, zenoh_dir: Path, secure: bool) -> None:
+    stack = LocalStack(model, workdir, zenoh_dir)
+    try:
+        stack.start_router()
+        if not secure:  # control: the health check fails while no service serves
+            assert stack.healthcheck("costmap") == 1
+        services = {name: stack.start_service(name) for name in EDGE_SERVICES}
+        stack.wait_healthy(EDGE_SERVICES, HEALTHY_WITHIN_S)
+
+        with zenoh.open(observer_config(stack, secure)) as observer:
+            watch = StatusWatch(observer)
+            robots = {host: stack.start_robot(host) for host in ROBOT_HOSTS}
+            robot_ids = {f"sim-{host}" for host in ROBOT_HOSTS}
+            reached = watch.wait_all(robot_ids, "goal_reached", GOAL_WITHIN_S)
+            stack.assert_running()
+            assert reached, f"robots' last states: {watch.states}\n" + "\n".join(
+                p.tail() for p in stack.processes
+            )
+
+        for host, process in robots.items():
+            code, out = stack.stop(process)
+            assert code == 0, process.tail()
+            summary = json.loads(out.strip().splitlines()[-1])
+            assert summary["robot_id"] == f"sim-{host}"
+            assert summary["final_state"] == "goal_reached", summary
+            assert summary["collision"] is None, summary
+            assert summary["accepted"] > 20, summary
+        for name in EDGE_SERVICES:
+            assert stack.healthcheck(name) == 0, name
+        for name, process in services.items():
+            code, _ = stack.stop(process)
+            assert code == 0, f"{name} did not shut down cleanly\n{process.tail()}"
+    finally:
+        stack.kill_all()
+
+
+def test_the_compose_stack_drives_two_sim_robots_to_their_goals(tmp_path):
+    model = load_compose(COMPOSE, env=planner_env())
+    run_stack(model, tmp_path, DEPLOY / "zenoh", secure=False)
+
+
+@pytest.mark.skipif(shutil.which("bash") is None, reason="make-credentials.sh needs bash")
+def test_the_secure_compose_stack_drives_two_sim_robots_to_their_goals(tmp_path, secure_zenoh_dir):
+    model = load_compose(COMPOSE, SECURE, env=planner_env())
+    assert model["services"][ROUTER]["command"][-1].endswith("router-secure.json5")
+    run_stack(model, tmp_path, secure_zenoh_dir, secure=True)
