@@ -6,10 +6,10 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test bench lint venv clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml requirements-ros2.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[dev]'
+	$(BIN)/python -m pip install -q -e '.[dev,ros2]' -r requirements-ros2.txt
 	touch $(STAMP)
 
 venv: $(STAMP)
@@ -29,6 +29,7 @@ bench: $(STAMP)
 	$(BIN)/sacplanner bench train --json bench/out/train.json
 	$(BIN)/sacplanner bench policy --json bench/out/policy.json
 	$(BIN)/sacplanner bench planners --json bench/out/planners.json
+	$(BIN)/sacplanner bench ros2_latency --json bench/out/ros2_latency.json
 	$(BIN)/sacplanner bench latency --sweep 1,10,50,100 --rate 5 --duration 20 --json bench/out/latency.json
 
 lint: $(STAMP)

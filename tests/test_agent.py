@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import math
 import queue
+import sys
 import time
 from collections import deque
 from contextlib import ExitStack
@@ -261,7 +262,13 @@ def test_losing_the_edge_stops_the_robot_until_it_is_back_and_commands_flow(rig)
         assert agent.state == "driving"
 
 
-def test_ros2_driver_without_ros2_installed_fails_with_the_install_hint(capsys):
+def test_ros2_driver_without_ros2_installed_fails_with_the_install_hint(capsys, monkeypatch):
+    import robot_agent.drivers
+
+    # Hide rclpy (the ros2 extra is installed here) to see what a robot without it gets.
+    monkeypatch.setitem(sys.modules, "rclpy", None)
+    monkeypatch.delitem(sys.modules, "robot_agent.drivers.ros2", raising=False)
+    monkeypatch.delattr(robot_agent.drivers, "ros2", raising=False)
     parser = argparse.ArgumentParser()
     agent_command.register(parser.add_subparsers())
     args = parser.parse_args(["agent", "--driver", "ros2", "--robot-id", "r1"])

@@ -371,3 +371,57 @@ def test_the_script_rejects_unusable_robot_ids(tmp_path, ids):
     assert result.returncode == 2
     assert "error" in result.stderr
     assert not (tmp_path / "credentials.txt").exists()
+
+
+# --- a mesh of two secure routers (the recipe of docs/deploy.md) -----------------------------
+
+ROUTER_A_ID = "a1a1a1a1a1a1a1a1"  # the listening router's fixed Zenoh id
+
+
+def mesh_router_b(endpoint: str, router_a: str, dictionary: Path, peer_subject: bool):
+    """Router B dials router A as user `router`; A's link carries no username on B's side
+    (user/password authenticates the dialling side only), so B knows A by its zid."""
+    config = router_config(ROUTER_SECURE, endpoint, dictionary)
+    config.insert_json5("connect/endpoints", json.dumps([router_a]))
+    config.insert_json5("transport/auth/usrpwd/user", '"router"')
+    config.insert_json5("transport/auth/usrpwd/password", json.dumps(PASSWORDS["router"]))
+    if peer_subject:
+        acl = json.loads(config.get_json("access_control"))
+        acl["subjects"].append({"id": "mesh-peers", "zids": [ROUTER_A_ID]})
+        (policy,) = [p for p in acl["policies"] if p["id"] == "router"]
+        policy["subjects"].append("mesh-peers")
+        config.insert_json5("access_control", json.dumps(acl))
+    return config
+
+
+@pytest.mark.parametrize("peer_subject", [True, False], ids=["with-zid-subject", "without"])
+def test_two_secure_routers_relay_only_with_the_zid_subject(tmp_path, peer_subject):
+    dictionary = tmp_path / "credentials.txt"
+    dictionary.write_text("".join(f"{user}:{pw}\n" for user, pw in PASSWORDS.items()))
+    a_endpoint, b_endpoint = loopback_endpoint(), loopback_endpoint()
+    a_config = router_config(ROUTER_SECURE, a_endpoint, dictionary)
+    a_config.insert_json5("id", json.dumps(ROUTER_A_ID))
+    with ExitStack() as stack:
+        stack.enter_context(zenoh.open(a_config))
+        b = stack.enter_context(
+            zenoh.open(mesh_router_b(b_endpoint, a_endpoint, dictionary, peer_subject))
+        )
+        assert wait_until(lambda: bool(b.info.routers_zid()), time.monotonic() + WAIT_S)
+
+        def on(endpoint: str, user: str) -> zenoh.Session:
+            config = client_config(endpoint, user, PASSWORDS[user])
+            return stack.enter_context(zenoh.open(config))
+
+        r1_on_a = on(a_endpoint, "r1")
+        robot = Inbox(r1_on_a, cmd_vel("r1"))
+        costmap = Inbox(on(b_endpoint, "costmap"), keys.robot_wildcard(Topic.SCAN))
+        inference = on(b_endpoint, "inference")
+        time.sleep(SETTLE_S * 2)
+        put_for(r1_on_a, scan("r1"), 1.0)
+        put_for(inference, cmd_vel("r1"), 1.0)
+        if peer_subject:
+            assert costmap.wait_for(scan("r1")), "r1 on A -> costmap on B"
+            assert robot.wait_for(cmd_vel("r1")), "inference on B -> r1 on A"
+        else:  # B denies everything on its link to A: the mesh carries nothing
+            assert costmap.received() == set()
+            assert robot.received() == set()

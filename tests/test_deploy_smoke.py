@@ -11,8 +11,11 @@ are stopped with the compose stop signals (SIGTERM; SIGINT for the robots).
 
 The secure variant adds docker-compose.secure.yml, after running make-credentials.sh the
 way docs/deploy.md says (into a copy of deploy/zenoh, so no secret lands in the tree).
-The inference service uses the compose default planner (sac) when the shipped policy is
-there, else sp.
+The inference service runs the compose default planner (sac, the shipped policy) when the
+policy file is there, else SACP_PLANNER=sp; either way it also loads dwa and sp, and the
+robots drive with sp, which they choose at run time (SACP_PLANNER of the agent, added to
+their environment): what is under test is the deployment, not the policy's driving, which
+the evaluation in models/ reports.
 """
 
 from __future__ import annotations
@@ -57,6 +60,7 @@ pytestmark = pytest.mark.timeout(120)
 
 SACPLANNER = Path(sys.executable).with_name("sacplanner")
 ROBOT_HOSTS = ("smoke1", "smoke2")  # two replicas of the scalable sim-robot service
+ROBOT_PLANNER = {"SACP_PLANNER": "sp"}  # the robots' run-time choice (see the docstring)
 HEALTHY_WITHIN_S = 45.0
 GOAL_WITHIN_S = 60.0  # c1 takes about 20 s of driving with sp
 STOP_WITHIN_S = 10.0
@@ -165,7 +169,8 @@ class LocalStack:
         assert service["entrypoint"] == ["/bin/sh", "-c"]
         argv = ["/bin/sh", "-c", self.rewrite_endpoints(service["command"][0])]
         stop = getattr(signal, service["stop_signal"])
-        return self.spawn(f"{SIM}-{hostname}", argv, self.environment(SIM, hostname), stop)
+        env = {**self.environment(SIM, hostname), **ROBOT_PLANNER}
+        return self.spawn(f"{SIM}-{hostname}", argv, env, stop)
 
     def healthcheck(self, name: str) -> int:
         """Run the service's compose healthcheck in its environment; the exit code."""

@@ -15,5 +15,6 @@ BENCHES: dict[str, str] = {
     "train": "sacplanner.benchmarks.train_bench",
     "policy": "sacplanner.benchmarks.policy_bench",
     "planners": "sacplanner.benchmarks.planners_bench",
+    "ros2_latency": "sacplanner.benchmarks.ros2_latency",
     "latency": "sacplanner.benchmarks.latency_bench",
 }

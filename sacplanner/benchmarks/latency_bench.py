@@ -137,8 +137,8 @@ def _run_fleet(size: int, args) -> dict[str, Any]:
         traces.recording = False
         used = window.close()
         health = _edge_counters(observer)
-        _in_parallel(RobotAgent.stop, agents)  # before reading their deques
-        figures = window.agent_figures(agents, settings.max_command_age)
+        _in_parallel(RobotAgent.stop, agents)  # their deques are read once they are still
+        figures = window.agent_figures(settings.max_command_age)
         figures |= _timeouts(robots.values(), window.started_at)
         figures |= traces.figures()
     return {"robots": size, **figures, **used, **health}
@@ -166,18 +166,22 @@ def _in_parallel(method, agents: list) -> None:
 
 
 class MeasureWindow:
-    """Marks where the measured part of a run starts, per agent and for CPU time."""
+    """The measured part of a run: how many round trips each agent had recorded at its start
+    and end, and CPU time."""
 
     def __init__(self, agents: list, edge_pid: int):
         self.started_at = time.monotonic()
-        self._latencies_before = [len(a.metrics.latencies) for a in agents]
-        self._scans_before = [a.metrics.scans_sent for a in agents]
+        self._agents = agents
+        self._start = [len(a.metrics.latencies) for a in agents]
+        self._end = self._start
         self._edge_pid = edge_pid
         self._cpu_before = (time.process_time(), _process_cpu_s(edge_pid))
 
     def close(self) -> dict[str, Any]:
-        """CPU cores used by this process (agents + simulation) and by the edge, load average."""
+        """End the window; CPU cores used over it by this process (agents and simulation) and
+        by the edge, and the load average."""
         wall = time.monotonic() - self.started_at
+        self._end = [len(a.metrics.latencies) for a in self._agents]
         own, edge = time.process_time(), _process_cpu_s(self._edge_pid)
         own0, edge0 = self._cpu_before
         return {
@@ -186,20 +190,20 @@ class MeasureWindow:
             "edge_cpu_cores": None if edge is None else round((edge - edge0) / wall, 2),
         }
 
-    def agent_figures(self, agents: list, max_command_age: float) -> dict[str, Any]:
+    def agent_figures(self, max_command_age: float) -> dict[str, Any]:
+        """Round trips within the window, and the share of scans answered over the whole run
+        (a window's edges would cut scans from their answers). Read once the agents stopped."""
         ages = np.concatenate(
             [
-                np.asarray(list(a.metrics.latencies)[n:], dtype=np.float64)
-                for a, n in zip(agents, self._latencies_before, strict=True)
+                np.asarray(list(a.metrics.latencies)[first:last], dtype=np.float64)
+                for a, first, last in zip(self._agents, self._start, self._end, strict=True)
             ]
         )
-        scans = sum(
-            a.metrics.scans_sent - n for a, n in zip(agents, self._scans_before, strict=True)
-        )
+        scans = sum(a.metrics.scans_sent for a in self._agents)
+        answered = sum(len(a.metrics.latencies) for a in self._agents)
         figures: dict[str, Any] = {
-            "scans": scans,
             "commands": int(ages.size),
-            "answered_fraction": round(ages.size / scans, 4) if scans else None,
+            "answered_fraction": round(answered / scans, 4) if scans else None,
             "stale_fraction": round(float(np.mean(ages > max_command_age)), 4)
             if ages.size
             else None,
