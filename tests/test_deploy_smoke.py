@@ -96,9 +96,9 @@ class LocalStack:
 
     # --- translation ----------------------------------------------------------------------
 
-    def rewrite_endpoints(self, text: str) -> str:
+    def rewrite_endpoints(self, text: str, endpoint: str | None = None) -> str:
         names = "|".join(map(re.escape, self.model["services"]))
-        return re.sub(rf"\btcp/(?:{names}):\d+", self.endpoint, text)
+        return re.sub(rf"\btcp/(?:{names}):\d+", endpoint or self.endpoint, text)
 
     def mounts(self, service: dict[str, Any]) -> list[tuple[Path, Any]]:
         zenoh_dir = (DEPLOY / "zenoh").resolve()
@@ -109,7 +109,7 @@ class LocalStack:
             mounts.append((host, target))
         return mounts
 
-    def environment(self, name: str, hostname: str) -> dict[str, str]:
+    def environment(self, name: str, hostname: str, endpoint: str | None = None) -> dict[str, str]:
         service = self.model["services"][name]
         env = {k: v for k, v in os.environ.items() if not k.startswith("SACP_")}
         env["PATH"] = f"{SACPLANNER.parent}{os.pathsep}{env.get('PATH', '')}"
@@ -119,7 +119,7 @@ class LocalStack:
                 continue
             if key.endswith(("CONFIG_FILE", "_PATH")) and value.startswith("/"):
                 value = str(host_path(value, self.mounts(service)))
-            env[key] = self.rewrite_endpoints(str(value))
+            env[key] = self.rewrite_endpoints(str(value), endpoint)
         return env
 
     # --- processes ------------------------------------------------------------------------
@@ -141,7 +141,8 @@ class LocalStack:
         self.processes.append(process)
         return process
 
-    def start_router(self) -> Process:
+    def start_router(self, listen: str | None = None, connect: str | None = None) -> Process:
+        """The router; `listen`/`connect` make a second router of a mesh."""
         router = self.model["services"][ROUTER]
         assert router["image"] == ZENOH_IMAGE
         flag, container_path = router["command"]
@@ -156,29 +157,32 @@ class LocalStack:
             config.write_text(text)
         env = {k: v for k, v in os.environ.items() if not k.startswith("SACP_")}
         env["SACP_ZENOH__CONFIG_FILE"] = str(config)
-        argv = [str(SACPLANNER), "router", "--listen", self.endpoint]
-        return self.spawn(ROUTER, argv, env, signal.SIGTERM)
+        if connect is not None:
+            env["SACP_ZENOH__CONNECT"] = connect
+        argv = [str(SACPLANNER), "router", "--listen", listen or self.endpoint]
+        return self.spawn(f"{ROUTER}-{'b' if listen else 'a'}", argv, env, signal.SIGTERM)
 
-    def start_service(self, name: str) -> Process:
+    def start_service(self, name: str, endpoint: str | None = None, replica: int = 1) -> Process:
         service = self.model["services"][name]
-        argv = [str(SACPLANNER), *map(self.rewrite_endpoints, service_argv(service))]
-        return self.spawn(name, argv, self.environment(name, f"smoke-{name}"), signal.SIGTERM)
+        argv = [str(SACPLANNER), *service_argv(service)]
+        env = self.environment(name, f"smoke-{name}-{replica}", endpoint)
+        return self.spawn(f"{name}-{replica}", argv, env, signal.SIGTERM)
 
-    def start_robot(self, hostname: str) -> Process:
+    def start_robot(self, hostname: str, endpoint: str | None = None) -> Process:
         service = self.model["services"][SIM]
         assert service["entrypoint"] == ["/bin/sh", "-c"]
-        argv = ["/bin/sh", "-c", self.rewrite_endpoints(service["command"][0])]
+        argv = ["/bin/sh", "-c", self.rewrite_endpoints(service["command"][0], endpoint)]
         stop = getattr(signal, service["stop_signal"])
-        env = {**self.environment(SIM, hostname), **ROBOT_PLANNER}
+        env = {**self.environment(SIM, hostname, endpoint), **ROBOT_PLANNER}
         return self.spawn(f"{SIM}-{hostname}", argv, env, stop)
 
-    def healthcheck(self, name: str) -> int:
+    def healthcheck(self, name: str, endpoint: str | None = None) -> int:
         """Run the service's compose healthcheck in its environment; the exit code."""
         test = self.model["services"][name]["healthcheck"]["test"]
         assert test[0] == "CMD"
         result = subprocess.run(
             [str(SACPLANNER), *test[2:]],
-            env=self.environment(name, f"smoke-{name}-health"),
+            env=self.environment(name, f"smoke-{name}-health", endpoint),
             cwd=self.workdir,
             capture_output=True,
             text=True,
@@ -187,13 +191,15 @@ class LocalStack:
         )
         return result.returncode
 
-    def wait_healthy(self, names: tuple[str, ...], within_s: float) -> None:
+    def wait_healthy(
+        self, names: tuple[str, ...], within_s: float, endpoint: str | None = None
+    ) -> None:
         deadline = time.monotonic() + within_s
         pending = list(names)
         while pending:
             assert time.monotonic() < deadline, f"not healthy in {within_s} s: {pending}"
             self.assert_running()
-            pending = [name for name in pending if self.healthcheck(name) != 0]
+            pending = [name for name in pending if self.healthcheck(name, endpoint) != 0]
 
     def assert_running(self) -> None:
         dead = [p for p in self.processes if p.popen.poll() is not None]
@@ -325,3 +331,38 @@ def test_the_secure_compose_stack_drives_two_sim_robots_to_their_goals(tmp_path,
     model = load_compose(COMPOSE, SECURE, env=planner_env())
     assert model["services"][ROUTER]["command"][-1].endswith("router-secure.json5")
     run_stack(model, tmp_path, secure_zenoh_dir, secure=True)
+
+
+def test_two_inference_replicas_behind_a_second_router_of_a_mesh(tmp_path):
+    """docs/deploy.md's scale-out: router B (the same router.json5) connects to router A;
+    the robot and costmap/waypoint use A, two inference replicas use B. The robot reaches
+    its goal, and both replicas answered it: each scan got two commands, the later one
+    dropped by the agent as out_of_order."""
+    model = load_compose(COMPOSE, env=planner_env())
+    stack = LocalStack(model, tmp_path)
+    router_b = f"tcp/127.0.0.1:{free_tcp_port()}"
+    try:
+        stack.start_router()
+        stack.start_router(listen=router_b, connect=stack.endpoint)
+        replicas = [stack.start_service("inference", router_b, replica=i) for i in (1, 2)]
+        for name in ("costmap", "waypoint"):
+            stack.start_service(name)
+        stack.wait_healthy(EDGE_SERVICES, HEALTHY_WITHIN_S)
+        with zenoh.open(observer_config(stack, secure=False)) as observer:
+            replies = observer.get(keys.service_health_wildcard("inference"), timeout=5.0)
+            instances = {str(reply.ok.key_expr) for reply in replies if reply.ok is not None}
+            assert len(instances) == 2, instances
+            watch = StatusWatch(observer)
+            robot = stack.start_robot(ROBOT_HOSTS[0])
+            reached = watch.wait_all({f"sim-{ROBOT_HOSTS[0]}"}, "goal_reached", GOAL_WITHIN_S)
+            stack.assert_running()
+            assert reached, f"last state: {watch.states}\n{robot.tail()}"
+        code, out = stack.stop(robot)
+        assert code == 0, robot.tail()
+        summary = json.loads(out.strip().splitlines()[-1])
+        assert summary["final_state"] == "goal_reached", summary
+        assert summary["dropped"].get("out_of_order", 0) > summary["accepted"] / 4, summary
+        for replica in replicas:
+            assert stack.stop(replica)[0] == 0, replica.tail()
+    finally:
+        stack.kill_all()

@@ -1,0 +1,102 @@
+"""Writes a shipped policy's report (models/NAME.md) from its run and its evaluation."""
+
+from __future__ import annotations
+
+import json
+import platform
+import shutil
+from pathlib import Path
+
+import torch
+
+from services.inference.policy import SACPolicy
+
+FAMILY_ORDER = ("open", "doorway", "tight_turn", "obstacle_in_way", "moving_obstacle")
+
+
+def _row(name: str, r: dict) -> str:
+    cells = []
+    for k in ("goal", "collision", "timeout", "lost_sight"):
+        lo, hi = r[k]["ci95"]
+        cells.append(f"{100 * r[k]['rate']:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]")
+    return f"| {name} | {r['episodes']} | " + " | ".join(cells) + " |"
+
+
+def eval_table(rep: dict) -> str:
+    lines = [
+        "| family | episodes | success | collision | timeout | lost sight |",
+        "|---|---|---|---|---|---|",
+        _row("**all**", rep["overall"]),
+    ]
+    fams = rep["per_family"]
+    for f in FAMILY_ORDER:
+        if f in fams:
+            lines.append(_row(f, fams[f]))
+    return "\n".join(lines)
+
+
+def write_model_card(
+    policy_path: Path, run_dir: Path, eval_json: Path, out_md: Path, command: str, extra: str = ""
+) -> None:
+    policy = SACPolicy.load(policy_path, "cpu")
+    meta = policy.meta
+    rep = json.loads(eval_json.read_text())
+    curve = run_dir / "learning_curve.png"
+    curve_name = out_md.with_suffix(".curve.png").name
+    if curve.exists():
+        shutil.copyfile(curve, out_md.parent / curve_name)
+    cfg = meta.get("config", {})
+    agent = cfg.get("agent", {})
+    net = agent.get("network", {})
+    conv = f"convs strides {net.get('conv_strides')} x {net.get('conv_filters')} filters"
+    mlp = (
+        f"{net.get('feature_dim')} features, MLPs {net.get('mlp_layers')} x {net.get('hidden_dim')}"
+    )
+    algo = (
+        f"{agent.get('algo')} (K={agent.get('k_aug')} target / M={agent.get('m_aug')} Q "
+        f"augmentations, shift ±{agent.get('pad')} px)"
+    )
+    demos = (
+        f"{cfg.get('demo_episodes')} episodes of the shortest-path planner, BC "
+        f"pre-training {cfg.get('bc_pretrain_updates')} updates, BC term weight "
+        f"{agent.get('bc_weight')} decaying over {agent.get('bc_decay_updates')} updates"
+    )
+    machine = f"{platform.machine()}, {torch.get_num_threads()} torch threads, CPU only"
+    eval_cmd = (
+        f"sacplanner eval --policy {policy_path.as_posix()} "
+        f"--episodes {rep['overall']['episodes']} --seed {rep['seed']}"
+    )
+    rows = [
+        ("preset", "edge-cpu (`training/presets.py`)"),
+        ("algorithm", algo),
+        ("seed", meta.get("seed")),
+        ("state", f"polar {net.get('obs_shape')} (channels, angle rows, range columns), 4 m"),
+        ("network", f"{conv}, {mlp}"),
+        ("episodes", f"{meta.get('episodes')} (demos included)"),
+        ("environment steps", meta.get("env_steps")),
+        ("gradient updates", meta.get("updates")),
+        ("training wall time", f"{meta.get('wall_s', 0) / 60:.1f} min"),
+        ("machine", machine),
+        ("n-step / lock-step envs", f"{cfg.get('n_step')} / {cfg.get('num_envs')}"),
+        ("demonstrations", demos),
+        ("temperature floor", agent.get("alpha_min")),
+    ]
+    table = "\n".join(["| | |", "|---|---|"] + [f"| {k} | {v} |" for k, v in rows])
+    text = "\n\n".join(
+        [
+            f"# {out_md.stem}",
+            "The policy that `sacplanner serve --planner sac` serves by default.",
+            "## How it was trained",
+            f"```\n{command}\n```",
+            table,
+            f"![learning curve]({curve_name})",
+            "## Evaluation",
+            f"`{eval_cmd}`: held-out episodes of the training generator (eval split: disjoint "
+            "from every training seed), deterministic actions (the mean); rates with 95% Wilson "
+            "intervals.",
+            eval_table(rep),
+            f"Mean return {rep['mean_return']:.2f}, mean episode length {rep['mean_steps']:.1f}.",
+            extra,
+        ]
+    )
+    out_md.write_text(text + "\n")
