@@ -1,8 +1,11 @@
 """``sacplanner bench latency``: scan-to-command round trip of a simulated fleet on one edge.
 
 The edge is ``sacplanner serve`` in a subprocess on a free loopback port; the robots are
-simulated in this process ("open" rooms of up to ``--robots-per-world`` robots each), each
-driven by its real ``RobotAgent``. Measured, after a warm-up:
+simulated in this process, each driven by its real ``RobotAgent``, in "open" rooms of
+``--robots-per-world`` robots. One robot per room by default: a room casts all its robots'
+scans in one step and stamps them at its start, so shared rooms send in-phase bursts and
+count the casting of the others' scans as latency; the simulation's cost also grows with the
+square of the robots per room. Measured, after a warm-up:
 
 - round trip at the agents: each command's age on arrival (robot clock minus the echoed scan
   stamp), the number the watchdog judges;
@@ -62,9 +65,9 @@ def add_arguments(parser) -> None:
     parser.add_argument(
         "--robots-per-world",
         type=int,
-        default=10,
-        help=f"robots sharing one simulated room (1..{MAX_ROBOTS_PER_WORLD}; the simulation's "
-        "cost grows with its square)",
+        default=1,
+        help=f"robots sharing one simulated room, 1..{MAX_ROBOTS_PER_WORLD} (default 1: rooms "
+        "step on their own threads, so scans are not in phase, as on real robots)",
     )
     parser.add_argument(
         "--physics-hz", type=float, default=10.0, help="simulation step rate (>= --rate)"
