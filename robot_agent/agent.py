@@ -115,6 +115,10 @@ class AgentSettings(SacpSettings):
     planner: Planner | None = Field(
         None, description="Local planner to ask the edge for (None: the edge's default)."
     )
+    key_prefix: str = Field(
+        keys.DEFAULT_PREFIX,
+        description="First chunk(s) of every key; must match the edge's SACP_KEY_PREFIX.",
+    )
     required_service: str | None = Field(
         "inference",
         description="Service whose liveliness token must be present for the robot to move "
@@ -253,9 +257,11 @@ class RobotAgent:
         self.stop()
 
     def _declare(self, session: zenoh.Session) -> None:
+        prefix = self.settings.key_prefix
+
         def publisher(topic: keys.Topic, priority: zenoh.Priority, express: bool = False):
             return session.declare_publisher(
-                keys.robot_key(self.robot_id, topic),
+                keys.robot_key(self.robot_id, topic, prefix=prefix),
                 priority=priority,
                 express=express,
                 congestion_control=zenoh.CongestionControl.DROP,  # late sensor data is no use
@@ -266,13 +272,15 @@ class RobotAgent:
         self._status_pub = publisher(keys.Topic.STATUS, zenoh.Priority.DATA)
         self._goal_pub = publisher(keys.Topic.GOAL, zenoh.Priority.DATA)
         self._planner_pub = publisher(keys.Topic.PLANNER, zenoh.Priority.DATA)
-        self._token = session.liveliness().declare_token(keys.robot_alive_key(self.robot_id))
+        self._token = session.liveliness().declare_token(
+            keys.robot_alive_key(self.robot_id, prefix=prefix)
+        )
         self._cmd_sub = session.declare_subscriber(
-            keys.robot_key(self.robot_id, keys.Topic.CMD_VEL), self._on_command
+            keys.robot_key(self.robot_id, keys.Topic.CMD_VEL, prefix=prefix), self._on_command
         )
         if self.settings.required_service is not None:
             self._service_sub = session.liveliness().declare_subscriber(
-                keys.service_alive_wildcard(self.settings.required_service),
+                keys.service_alive_wildcard(self.settings.required_service, prefix=prefix),
                 self._on_service_liveliness,
                 history=True,
             )

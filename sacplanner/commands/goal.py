@@ -7,6 +7,7 @@ later goal always counts as new.
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 
@@ -45,7 +46,7 @@ def send_goal(session: zenoh.Session, goal: Goal, timeout_s: float) -> bool:
     """Publish `goal` once a waypoint service subscribes to it; False if none did in time."""
     # Reliable and blocking: unlike a tick's data, a dropped goal is not replaced by the next.
     publisher = session.declare_publisher(
-        keys.robot_key(goal.robot_id, Topic.GOAL),
+        keys.robot_key(goal.robot_id, Topic.GOAL, prefix=_prefix()),
         congestion_control=zenoh.CongestionControl.BLOCK,
     )
     try:
@@ -72,11 +73,17 @@ def run(args) -> int:
         print(f"sacplanner goal: {err}", file=sys.stderr)
         return 1
     if not sent:
+        key = keys.robot_key(goal.robot_id, Topic.GOAL, prefix=_prefix())
         print(
-            f"sacplanner goal: nobody subscribes to {keys.robot_key(goal.robot_id, Topic.GOAL)} "
+            f"sacplanner goal: nobody subscribes to {key} "
             "(is the waypoint service running?)",
             file=sys.stderr,
         )
         return 1
     print(f"goal {goal.goal_id} for {goal.robot_id}: x={goal.x} y={goal.y} yaw={goal.yaw:.3f}")
     return 0
+
+
+def _prefix() -> str:
+    """The deployment's key prefix: SACP_KEY_PREFIX, as the services read it."""
+    return os.environ.get("SACP_KEY_PREFIX", keys.DEFAULT_PREFIX)
