@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.costmap import CostmapParams
+from common.gridpath import path_length
 from common.messages import Goal, LaserScan, Odometry
 from services.costmap.stage import CostmapStage
 from services.inference.planners.base import LocalPlanner
@@ -63,8 +64,7 @@ class RunResult:
 
     @property
     def distance(self) -> float:
-        xy = np.array([(k.x, k.y) for k in self.ticks])
-        return float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum()) if len(xy) > 1 else 0.0
+        return path_length(np.array([(k.x, k.y) for k in self.ticks]))
 
     def metrics(self, dt: float) -> dict:
         v = np.array([k.v for k in self.ticks])
@@ -154,7 +154,7 @@ class ClosedLoop:
             costmap = self.costmap_stage.update(scan, odom)
             waypoint = self.waypoint_stage.update(costmap, goal)
             if seq == 0:
-                res.plan_length = _length(waypoint.path)
+                res.plan_length = path_length(np.asarray(waypoint.path, dtype=np.float64))
                 if sc.unexpected_static:
                     res.unexpected = add_unexpected(self.world, sc, np.asarray(waypoint.path))
             if waypoint.goal_reached:
@@ -167,20 +167,7 @@ class ClosedLoop:
                 self.robot.yaw,
                 self.world.occupancy(exclude_robot=ROBOT_ID),
             )
-            res.ticks.append(
-                Tick(
-                    t,
-                    self.robot.x,
-                    self.robot.y,
-                    self.robot.yaw,
-                    self.robot.v,
-                    self.robot.w,
-                    cmd.v,
-                    cmd.w,
-                    front,
-                    (waypoint.x, waypoint.y),
-                )
-            )
+            res.ticks.append(self._tick(t, cmd.v, cmd.w, front, (waypoint.x, waypoint.y)))
             for ob in self.world.obstacles:
                 res.obstacle_trace.append((ob.x, ob.y, ob.radius))
             if self._drive(cmd.v, cmd.w, res):
@@ -190,21 +177,12 @@ class ClosedLoop:
         else:
             res.aborted = "timeout"
         if not res.ticks or res.ticks[-1].t < t:
-            res.ticks.append(
-                Tick(
-                    t,
-                    self.robot.x,
-                    self.robot.y,
-                    self.robot.yaw,
-                    self.robot.v,
-                    self.robot.w,
-                    0.0,
-                    0.0,
-                    math.inf,
-                    (math.nan, math.nan),
-                )
-            )
+            res.ticks.append(self._tick(t, 0.0, 0.0, math.inf, (math.nan, math.nan)))
         return res
+
+    def _tick(self, t: float, v_cmd: float, w_cmd: float, front: float, waypoint) -> Tick:
+        r = self.robot
+        return Tick(t, r.x, r.y, r.yaw, r.v, r.w, v_cmd, w_cmd, front, waypoint)
 
     def _drive(self, v_cmd: float, w_cmd: float, res: RunResult) -> bool:
         """Advance one tick; True when the run must stop (a collision with the map)."""
@@ -241,8 +219,3 @@ class ClosedLoop:
         world.grid.data[:] = self._pristine  # the unexpected static box: take it away
         world.static = world.grid.occupied()
         return "unexpected_static"
-
-
-def _length(path) -> float:
-    p = np.asarray(path, dtype=np.float64)
-    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0
