@@ -338,3 +338,16 @@ def test_lidar_observation_is_the_normalised_scan_and_the_waypoint():
     d, b = info["distance"], info["bearing"]
     near = min(d / env.params.state.max_range, 1.0)
     assert obs[360:] == pytest.approx([near, math.sin(b), math.cos(b)], abs=1e-6)
+
+
+def test_localisation_noise_moves_the_pose_the_state_is_built_at():
+    from training.env import EnvParams, PolarNavEnv
+
+    clean = PolarNavEnv(EnvParams(family="open"))
+    noisy = PolarNavEnv(EnvParams(family="open", localisation_noise=0.05))
+    clean.reset(seed=3)
+    noisy.reset(seed=3)
+    r = noisy.robot
+    errors = [np.hypot(*(np.array(noisy.believed_pose()[:2]) - (r.x, r.y))) for _ in range(50)]
+    assert 0.02 < np.mean(errors) < 0.12  # ~ sigma * sqrt(pi/2) for a 2-D Gaussian
+    assert clean.believed_pose() == (clean.robot.x, clean.robot.y, clean.robot.yaw)

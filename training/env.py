@@ -35,6 +35,12 @@ class EnvParams(BaseModel):
     family: str | None = Field(None, description="Draw only this family (None: the mix).")
     timeout_factor: float = Field(3.0, description="Cap = factor x path time at top speed.")
     timeout_slack: int = Field(30, description="Steps added to the cap.")
+    localisation_noise: float = Field(
+        0.0,
+        ge=0,
+        description="Std of the pose error the costmap and state are built at, m "
+        "(and the same number in rad for the yaw); 0: perfect localisation.",
+    )
     state: StateParams = Field(default_factory=StateParams)
     costmap: CostmapParams = Field(default_factory=CostmapParams)
     lidar: LidarParams = Field(default_factory=LidarParams)
@@ -162,16 +168,24 @@ class PolarNavEnv(gym.Env):
             self.np_random,
         )
 
+    def believed_pose(self) -> tuple[float, float, float]:
+        """Where the robot thinks it is: the true pose plus localisation noise, if any."""
+        r, s = self.robot, self.params.localisation_noise
+        if s <= 0:
+            return r.x, r.y, r.yaw
+        e = self.np_random.normal(0.0, s, 3)
+        return r.x + e[0], r.y + e[1], r.yaw + e[2]
+
     def _observe(self):
         ranges = self.scan()
         lp = self.lidar.params
-        r = self.robot
+        x, y, yaw = self.believed_pose()
         self.last_ranges = ranges
         self.last_costmap: CostmapGrid = self.costmap.update(
-            ranges, lp.angle_min, lp.angle_increment, lp.range_min, lp.range_max, r.x, r.y, r.yaw
+            ranges, lp.angle_min, lp.angle_increment, lp.range_min, lp.range_max, x, y, yaw
         )
         wx, wy = self.episode.waypoint
-        state = self.state_builder.build(self.last_costmap, r.x, r.y, r.yaw, wx, wy)
+        state = self.state_builder.build(self.last_costmap, x, y, yaw, wx, wy)
         self.last_state = state
         if self.params.obs == "lidar":
             d, b = self._goal_polar()
