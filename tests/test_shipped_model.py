@@ -1,0 +1,39 @@
+"""The shipped policy loads, serves batches, and scores on fresh held-out episodes what its
+report says it scores (models/sacplanner-drq.eval.json, made by `sacplanner eval`)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from services.inference.planners.sac import DEFAULT_POLICY
+from services.inference.policy import SACPolicy
+from training.evaluate import env_params_for, policy_actor, run_episodes, wilson_interval
+
+REPORT = DEFAULT_POLICY.with_suffix(".eval.json")
+
+
+def test_shipped_policy_loads_and_acts_on_a_batch():
+    policy = SACPolicy.load(DEFAULT_POLICY, "cpu")
+    states = np.random.default_rng(0).integers(0, 256, (5, *policy.obs_shape), dtype=np.uint8)
+    actions = policy.act(states)
+    assert actions.shape == (5, 2) and np.isfinite(actions).all()
+    assert (actions[:, 0] >= -0.3 - 1e-5).all() and (actions[:, 0] <= 0.5 + 1e-5).all()
+    np.testing.assert_allclose(policy.act(states[2]), actions[2], atol=1e-5)
+
+
+@pytest.mark.timeout(400)
+def test_shipped_policy_scores_what_its_report_says_on_fresh_held_out_episodes():
+    report = json.loads(Path(REPORT).read_text())
+    claimed = report["overall"]["goal"]
+    policy = SACPolicy.load(DEFAULT_POLICY, "cpu")
+    # Seed 1 of the eval split: episodes the report (seed 0) did not use, nor did training.
+    results = run_episodes(policy_actor(policy), 100, seed=1,
+                           params=env_params_for(policy.meta), num_envs=10)
+    successes = sum(r["outcome"] == "goal" for r in results)
+    lo, hi = wilson_interval(successes, len(results))
+    assert lo <= claimed["ci95"][1] and hi >= claimed["ci95"][0], (
+        f"{successes}/100 here against {claimed['rate']:.3f} reported")
