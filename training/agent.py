@@ -53,15 +53,27 @@ class AgentConfig:
     """DrQ: augmentations averaged in the Q loss."""
     pad: int = 4
     """Random-shift amplitude, pixels (paper: +-4)."""
-    bf16: bool = False
-    """bf16 autocast for the forward passes."""
-    channels_last: bool = False
+    bf16: bool | None = False
+    """bf16 autocast for the forward passes; None: where the hardware has bf16 units."""
+    channels_last: bool | None = False
     """Channels-last memory format for the convolutions."""
     bc_weight: float = 0.0
     """Initial weight of the behaviour-cloning loss on demonstrations."""
     bc_decay_updates: int = 20000
     """Updates over which the BC weight decays linearly to zero."""
     network: NetworkConfig = field(default_factory=NetworkConfig)
+
+
+def bf16_supported(device: torch.device) -> bool:
+    """bf16 pays only with hardware for it: AVX-512 BF16 / AMX on x86, or a CUDA GPU."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = f.read()
+    except OSError:
+        return False
+    return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
 class Critic(nn.Module):
@@ -86,7 +98,9 @@ class SACAgent:
         self.critic = Critic(net).to(self.device)
         self.encoder_target = copy.deepcopy(self.encoder).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        if cfg.channels_last:
+        self.bf16 = bf16_supported(self.device) if cfg.bf16 is None else cfg.bf16
+        self.channels_last = self.bf16 if cfg.channels_last is None else cfg.channels_last
+        if self.channels_last:
             for m in (self.encoder, self.encoder_target):
                 m.to(memory_format=torch.channels_last)
         self.log_alpha = torch.tensor(
@@ -108,12 +122,12 @@ class SACAgent:
         return self.log_alpha.detach().exp().clamp(min=self.cfg.alpha_min)
 
     def _autocast(self):
-        if not self.cfg.bf16:
+        if not self.bf16:
             return nullcontext()
         return torch.autocast(self.device.type, dtype=torch.bfloat16)
 
     def _prep(self, obs: torch.Tensor) -> torch.Tensor:
-        if self.cfg.channels_last:
+        if self.channels_last:
             return obs.contiguous(memory_format=torch.channels_last)
         return obs
 

@@ -48,12 +48,15 @@ def run(args) -> dict:
         n = args.updates if name != "paper" else max(3, args.updates // 5)
         for algo in args.algos.split(","):
             variants = {
-                "fp32": {},
-                "bf16": {"bf16": True},
+                "fp32": {"bf16": False, "channels_last": False},
+                "bf16": {"bf16": True, "channels_last": False},
                 "bf16_cl": {"bf16": True, "channels_last": True},
             }
             if algo != "drq":
-                variants = {"fp32": {}, "bf16": {"bf16": True}}
+                variants = {
+                    "fp32": {"bf16": False, "channels_last": False},
+                    "bf16": {"bf16": True, "channels_last": False},
+                }
             base = None
             for tag, extra in variants.items():
                 agent = SACAgent(replace(cfg.agent, algo=algo, **extra))
