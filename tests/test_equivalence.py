@@ -11,7 +11,6 @@ stale; the commands must agree tick for tick.
 from __future__ import annotations
 
 import queue
-import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -19,6 +18,7 @@ from contextlib import contextmanager
 import msgpack
 import pytest
 import zenoh
+from edgeutil import edge_in_thread
 from netutil import loopback_endpoint
 
 from common import keys
@@ -30,7 +30,7 @@ from common.transport import open_session_retrying, wait_until
 from robot_agent.drivers.base import SensorFrame
 from robot_agent.drivers.sim import SimWorld
 from sacplanner.commands.health import query_health
-from services.edge import SERVICE_NAMES, EdgeSettings, run_edge
+from services.edge import SERVICE_NAMES, EdgeSettings
 from services.inference.registry import make_planner
 from sim.runner import ClosedLoop
 from sim.scenarios.unix_maze import SHIPPED_MAP, make_scenario
@@ -109,15 +109,8 @@ def edge() -> Iterator[str]:
         extra_planners=["sac"],
         pair_deadline_ms=60_000.0,  # a slow first forward pass must not drop tick 0
     )
-    stop, ready = threading.Event(), threading.Event()
-    thread = threading.Thread(target=run_edge, args=(settings, None, stop, ready))
-    thread.start()
-    try:
-        assert ready.wait(WAIT_S), "edge did not come up"
+    with edge_in_thread(settings, wait_s=WAIT_S):
         yield endpoint
-    finally:
-        stop.set()
-        thread.join(WAIT_S)
 
 
 def _robots_seen(session: zenoh.Session) -> dict[str, list[str]]:

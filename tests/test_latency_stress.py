@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 import zenoh
+from edgeutil import edge_in_thread
 from netutil import loopback_endpoint
 
 from common import keys
@@ -34,7 +35,7 @@ from robot_agent.drivers.sim import SimRobot, SimWorld
 from robot_agent.watchdog import LatencyWatchdog
 from services.base import COMMAND_QOS
 from services.costmap.stage import CostmapStage
-from services.edge import EdgeSettings, close_services, run_edge, start_services
+from services.edge import EdgeSettings, close_services, start_services
 from services.inference.planners.base import LocalPlanner, PlannerInput, PlannerOutput
 from services.inference.stage import InferenceStage
 from services.waypoint.stage import WaypointStage
@@ -59,15 +60,8 @@ def edge() -> Iterator[str]:
         extra_planners=[],
         key_prefix=EDGE_PREFIX,
     )
-    stop, ready = threading.Event(), threading.Event()
-    thread = threading.Thread(target=run_edge, args=(settings, None, stop, ready))
-    thread.start()
-    try:
-        assert ready.wait(WAIT_S), "edge did not come up"
+    with edge_in_thread(settings, wait_s=WAIT_S):
         yield endpoint
-    finally:
-        stop.set()
-        thread.join(WAIT_S)
 
 
 def _swap_prefix(key: str, old: str, new: str) -> str:

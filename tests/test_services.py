@@ -18,6 +18,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from edgeutil import edge_in_thread
 from netutil import loopback_endpoint
 
 from common import keys
@@ -30,7 +31,7 @@ from sacplanner.commands import goal as goal_command
 from sacplanner.commands import health as health_command
 from services.base import MAX_REJECT_REASONS, LatestPerRobot, SeqPairs, ServiceCounters
 from services.costmap.stage import CostmapStage
-from services.edge import EdgeSettings, run_edge
+from services.edge import EdgeSettings
 from services.inference.planners.shortest_path import ShortestPathPlanner
 from services.inference.stage import InferenceStage
 from services.waypoint.stage import WaypointStage
@@ -52,16 +53,8 @@ def edge() -> Iterator[str]:
         planner="sp",
         extra_planners=["dwa"],
     )
-    stop, ready = threading.Event(), threading.Event()
-    thread = threading.Thread(target=run_edge, args=(settings, None, stop, ready))
-    thread.start()
-    try:
-        assert ready.wait(WAIT_S), "edge did not come up"
+    with edge_in_thread(settings, wait_s=WAIT_S):
         yield endpoint
-    finally:
-        stop.set()
-        thread.join(WAIT_S)
-    assert not thread.is_alive(), "edge did not shut down"
 
 
 def _robot_session(endpoint: str):
