@@ -148,5 +148,7 @@ def _run(args, edge_log, agent_log) -> int:
                 {"planner": args.planner, "scenario": args.scenario, "robots": summaries}, indent=2
             )
         )
-    reached = sum(s.get("final_state") == "goal_reached" for s in summaries.values())
-    return 130 if interrupted else (0 if reached == len(robots) else 1)
+    if interrupted:
+        return 130
+    # The demo ran when every robot reported; where each got to is in the table and JSON.
+    return 0 if len(summaries) == len(robots) and edge.returncode in (0, -2, 130) else 1
