@@ -249,3 +249,43 @@ def test_a_malformed_payload_on_every_subscribed_key_is_counted_and_others_are_s
         for service in SUBSCRIBED:
             assert _health(bad, service, instances[service])["serving"] is True
         del token
+
+
+@pytest.mark.timeout(120)
+def test_demo_runs_the_edge_and_a_fleet_as_processes_and_reports_each_robot(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    from netutil import free_tcp_port
+
+    out = tmp_path / "demo"
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "sacplanner.cli",
+            "demo",
+            "--robots",
+            "2",
+            "--planner",
+            "sp",
+            "--duration",
+            "40",
+            "--port",
+            str(free_tcp_port()),
+            "--out",
+            str(out),
+            "--json",
+            str(out / "outcome.json"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=110,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    robots = json.loads((out / "outcome.json").read_text())["robots"]
+    assert sorted(robots) == ["r1", "r2"]
+    assert all(r["accepted"] > 20 and r["collision"] is None for r in robots.values())
+    assert sum(r["final_state"] == "goal_reached" for r in robots.values()) >= 1
+    assert (out / "fleet_open_sp.png").stat().st_size > 5000
