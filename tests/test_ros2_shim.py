@@ -24,12 +24,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-import rclpy
 from geometry_msgs.msg import PoseStamped, Twist, TwistStamped
 from nav_msgs.msg import Odometry
 from netutil import loopback_endpoint
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, qos_profile_sensor_data
 from sensor_msgs.msg import LaserScan
@@ -42,6 +39,7 @@ from robot_agent.agent import STOPPED_STATES, AgentSettings, RobotAgent
 from robot_agent.drivers import ros2_convert as convert
 from robot_agent.drivers.base import SensorFrame
 from robot_agent.drivers.ros2 import Ros2Driver
+from robot_agent.drivers.ros2_spin import spinning_node
 from robot_agent.drivers.sim import SimRobot, SimWorld
 from sacplanner.commands import agent as agent_command
 from services.edge import EdgeSettings, run_edge
@@ -113,25 +111,6 @@ class Edge:
 
 
 ScanFilter = Callable[[int, LaserScan], None]  # (scan number, message) -> edits it in place
-
-
-@contextmanager
-def spinning_node(name: str) -> Iterator[Node]:
-    """A node with a context of its own, spun on a thread until the block ends."""
-    context = Context()
-    rclpy.init(args=[name], context=context)
-    node = Node(name, context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
-    try:
-        yield node
-    finally:
-        executor.shutdown()
-        spinner.join()
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
 
 
 class RosRobot:

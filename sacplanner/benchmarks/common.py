@@ -71,3 +71,12 @@ def write_json(path: Path, bench: str, figures: dict, settings: dict) -> None:
         "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
     path.write_text(json.dumps(payload, indent=2) + "\n")
+
+
+def loopback_endpoint() -> str:
+    """A Zenoh endpoint on a TCP port of 127.0.0.1 that was free a moment ago."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"

@@ -28,7 +28,6 @@ import math
 import os
 import queue
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -39,6 +38,8 @@ from contextlib import ExitStack
 from typing import Any
 
 import numpy as np
+
+from sacplanner.benchmarks.common import loopback_endpoint
 
 DESCRIPTION = "fleet scan->command round trip on a `sacplanner serve` edge vs the Zenoh floor, ms"
 
@@ -113,7 +114,7 @@ def _run_fleet(size: int, args) -> dict[str, Any]:
     from common.transport import open_session_retrying
     from robot_agent.agent import AgentSettings, RobotAgent
 
-    endpoint = _free_endpoint()
+    endpoint = loopback_endpoint()
     settings = AgentSettings(
         zenoh=AgentZenohSettings(connect=[endpoint]), rate_hz=args.rate, planner=args.planner
     )
@@ -369,7 +370,7 @@ def _echo_floor(samples: int) -> dict[str, Any]:
     from common.config import ZenohSettings
     from common.transport import open_session, open_session_retrying
 
-    endpoint = _free_endpoint()
+    endpoint = loopback_endpoint()
     payload = encode(_scan_like())
     qos = {"priority": zenoh.Priority.REAL_TIME, "express": True}
     echoes: queue.SimpleQueue[float] = queue.SimpleQueue()
@@ -427,12 +428,6 @@ def _scan_like():
 
 
 # -- helpers -------------------------------------------------------------------------------------
-
-
-def _free_endpoint() -> str:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
 
 
 def _percentiles_ms(name: str, seconds: np.ndarray, with_max: bool = False) -> dict[str, Any]:

@@ -23,13 +23,14 @@ from __future__ import annotations
 
 import os
 import random
-import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
 import numpy as np
+
+from sacplanner.benchmarks.common import loopback_endpoint
 
 DESCRIPTION = "ROS 2 shim round trip (/scan -> /cmd_vel) vs the Zenoh-native agent's, ms"
 
@@ -50,7 +51,7 @@ def run(args) -> dict:
     from common.config import ZenohSettings
     from services.edge import EdgeSettings
 
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = loopback_endpoint()
     zenoh = ZenohSettings(listen=[endpoint])
     scans = args.warmup + args.scans
     with _serving_edge(EdgeSettings(zenoh=zenoh, instance="bench", planner=args.planner)):
@@ -98,7 +99,9 @@ def _ros2(endpoint: str, scans: int) -> tuple[list[float], ...]:
 
     received: list[float] = []
     published: list[float] = []
-    with _spinning_node("bench_robot") as node:
+    from robot_agent.drivers.ros2_spin import spinning_node
+
+    with spinning_node("bench_robot") as node:
         node.create_subscription(
             Twist, "cmd_vel", lambda _msg: received.append(time.monotonic()), 10
         )
@@ -272,36 +275,6 @@ def _private_ros_domain() -> None:
     os.environ["ROS_DOMAIN_ID"] = str(random.SystemRandom().randint(1, 100))
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     os.environ["ROS_STATIC_PEERS"] = ""
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-@contextmanager
-def _spinning_node(name: str):
-    """A node with a context of its own, spun on a thread while inside."""
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.node import Node
-
-    context = Context()
-    rclpy.init(args=[name], context=context)
-    node = Node(name, context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
-    try:
-        yield node
-    finally:
-        executor.shutdown()
-        spinner.join()
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
 
 
 @contextmanager
