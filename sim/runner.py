@@ -121,9 +121,8 @@ class ClosedLoop:
         )
         self._pristine = self.world.grid.data.copy()  # to remove a hit unexpected obstacle
 
-    def _messages(self, seq: int, t: float) -> tuple[LaserScan, Odometry]:
+    def _messages(self, seq: int, t: float, occ: np.ndarray) -> tuple[LaserScan, Odometry]:
         r, lp = self.robot, self.lidar.params
-        occ = self.world.occupancy(exclude_robot=ROBOT_ID)
         ranges = self.lidar.cast(
             occ, self.world.resolution, self.world.origin, r.x, r.y, r.yaw, self.rng
         )
@@ -150,13 +149,15 @@ class ClosedLoop:
         t, seq = 0.0, 0
         while t <= self.max_time:
             self.world.robots[ROBOT_ID] = (self.robot.x, self.robot.y, self.robot.yaw)
-            scan, odom = self._messages(seq, t)
+            occ = self.world.occupancy(exclude_robot=ROBOT_ID)  # what the LiDAR sees now
+            scan, odom = self._messages(seq, t, occ)
             costmap = self.costmap_stage.update(scan, odom)
             waypoint = self.waypoint_stage.update(costmap, goal)
             if seq == 0:
                 res.plan_length = path_length(np.asarray(waypoint.path, dtype=np.float64))
                 if sc.unexpected_static:
                     res.unexpected = add_unexpected(self.world, sc, np.asarray(waypoint.path))
+                    occ = self.world.occupancy(exclude_robot=ROBOT_ID)  # the box is there now
             if waypoint.goal_reached:
                 res.reached = True
                 break
@@ -165,7 +166,7 @@ class ClosedLoop:
                 self.robot.x,
                 self.robot.y,
                 self.robot.yaw,
-                self.world.occupancy(exclude_robot=ROBOT_ID),
+                occ,
             )
             res.ticks.append(self._tick(t, cmd.v, cmd.w, front, (waypoint.x, waypoint.y)))
             for ob in self.world.obstacles:
