@@ -90,7 +90,7 @@ class PolarNavEnv(gym.Env):
             self._seed, self._index = int(seed), 0
         index = int(options.get("index", self._index))
         self._index = index + 1
-        family = options.get("family", self.params.family)
+        family = options.get("family") or self.params.family  # None: the env's own
         self.episode = ep = self.generator.sample(self.params.split, self._seed, index, family)
         self.robot = RobotState(*ep.start)
         self.costmap = LayeredCostmap(self.params.costmap, ep.known_map)
