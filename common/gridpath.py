@@ -28,12 +28,22 @@ def navfn_costs(costmap: np.ndarray, allow_unknown: bool = True) -> np.ndarray:
 
 
 class PotentialField:
-    """Cumulative cost from a start cell to every cell; paths are read back by descent."""
+    """Cumulative cost from a start cell to every cell; paths are read back by descent.
 
-    def __init__(self, cell_costs: np.ndarray, start: tuple[int, int]):
+    With ``ends`` the search stops once every end cell is settled: their costs and paths
+    are exactly those of the full search (Dijkstra never revises a settled cell), and
+    the rest of the field is partial. Only ask about the ends then.
+    """
+
+    def __init__(
+        self,
+        cell_costs: np.ndarray,
+        start: tuple[int, int],
+        ends: list[tuple[int, int]] | None = None,
+    ):
         self.cell_costs = cell_costs
         self._mcp = MCP_Geometric(cell_costs, fully_connected=True)
-        self.potential, _ = self._mcp.find_costs([start])
+        self.potential, _ = self._mcp.find_costs([start], ends=ends)
         self.start = start
 
     def reachable(self, cell: tuple[int, int]) -> bool:
@@ -51,8 +61,9 @@ class PotentialField:
 def shortest_path(
     cell_costs: np.ndarray, start: tuple[int, int], goal: tuple[int, int]
 ) -> np.ndarray:
-    """(row, col) cells from start to goal; empty when there is no path."""
-    return PotentialField(cell_costs, start).path_to(goal)
+    """(row, col) cells from start to goal; empty when there is no path. The search
+    stops at the goal."""
+    return PotentialField(cell_costs, start, ends=[goal]).path_to(goal)
 
 
 def path_length(points_xy: np.ndarray) -> float:

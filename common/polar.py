@@ -15,13 +15,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Literal
 
 import cv2
 import numpy as np
 from pydantic import BaseModel, Field
 
-from common.costmap import LETHAL, UNKNOWN, CostmapGrid
+from common.costmap import INSCRIBED, LETHAL, UNKNOWN, CostmapGrid
 from common.geometry import distance_and_bearing, to_robot_frame
 
 WAYPOINT_VALUE = 255
@@ -40,6 +41,22 @@ class StateParams(BaseModel):
         4, ge=1, description="Least samples per pixel side (max-pooled); raised to one a cell."
     )
     waypoint_half_size: int = Field(1, ge=0, description="Waypoint square half-side, pixels.")
+    cost_gamma: float = Field(
+        1.0,
+        gt=0,
+        description="Inflated costs c (1..252) enter the image as 252 (c / 252)^gamma. With "
+        "the paper's inflation (cost scaling 0.5) a 1 m corridor is uniformly 212-253; gamma "
+        "g shows it as cost scaling 0.5 g would, without changing the planners' costmap.",
+    )
+
+
+@lru_cache(maxsize=4)
+def _gamma_table(gamma: float) -> np.ndarray:
+    """uint8 lookup: inflated costs 1..252 raised to ``gamma``; 0 and 253-255 unchanged."""
+    table = np.arange(256, dtype=np.float64)
+    band = slice(1, INSCRIBED)
+    table[band] = (INSCRIBED - 1) * (table[band] / (INSCRIBED - 1)) ** gamma
+    return np.round(table).astype(np.uint8)
 
 
 @dataclass(frozen=True)
@@ -94,6 +111,9 @@ class StateBuilder:
         )
         samples = sampled.ravel()[: pat.count]  # without the padding
         out = np.maximum.reduceat(samples, pat.starts).reshape(self.height, self.width)
+        gamma = self.params.cost_gamma
+        if gamma != 1.0:  # monotone, so it commutes with the max-pooling
+            out = _gamma_table(gamma)[out]
         out[out == UNKNOWN] = LETHAL  # unknown space is shown as an obstacle
         return out
 

@@ -236,3 +236,21 @@ def test_cart_channel_orientation_channel_encodes_the_yaw(yaw, value):
 def test_cartesian_one_cell_obstacle_is_seen_at_a_corner_of_the_window():
     grid = costmap_with((3.7, 3.75, 3.7, 3.75, LETHAL))
     assert lit(build("cart_arrow", grid=grid).image[0]) == {(1, 30)}
+
+
+def test_cost_gamma_spreads_inflated_costs_and_keeps_free_inscribed_and_lethal():
+    # An inflation gradient (212..252) beside an inscribed and a lethal cell block.
+    grid = costmap_with(
+        (0.5, 1.0, -0.2, 0.2, 212),
+        (1.0, 1.5, -0.2, 0.2, 252),
+        (1.5, 2.0, -0.2, 0.2, 253),
+        (2.0, 2.5, -0.2, 0.2, LETHAL),
+        (-1.5, -1.0, -0.2, 0.2, UNKNOWN),
+    )
+    plain = StateBuilder(StateParams()).obstacle_channel(grid, 0.0, 0.0, 0.0)
+    steep = StateBuilder(StateParams(cost_gamma=10.0)).obstacle_channel(grid, 0.0, 0.0, 0.0)
+    assert set(np.unique(plain)) == {0, 212, 252, 253, LETHAL}
+    expected = {0: 0, 212: round(252 * (212 / 252) ** 10), 252: 252, 253: 253, LETHAL: LETHAL}
+    for value, mapped in expected.items():
+        assert (steep[plain == value] == mapped).all(), value
+    assert expected[212] < 60  # 0.33 m beyond the inscribed radius reads well below 253

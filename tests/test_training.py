@@ -18,7 +18,8 @@ from training.agent import AgentConfig, SACAgent
 from training.augment import random_shift
 from training.evaluate import env_params_for, policy_actor, run_episodes, wilson_interval
 from training.presets import preset
-from training.replay import NStepAccumulator
+from training.demos import expert_action
+from training.replay import NStepAccumulator, ReplayBuffer
 from training.train import Trainer
 
 TINY_NET = NetworkConfig(
@@ -114,7 +115,8 @@ def test_wilson_interval_known_values():
 
 def _tiny_config(episodes, **kw):
     cfg = preset("edge-cpu")
-    agent = replace(cfg.agent, network=TINY_NET, bc_decay_updates=400)
+    net = replace(cfg.agent.network, hidden_dim=TINY_NET.hidden_dim, mlp_layers=TINY_NET.mlp_layers)
+    agent = replace(cfg.agent, network=net, bc_decay_updates=400, critic_warmup_updates=100)
     env = cfg.env.model_copy(update={"family": "open"})
     return replace(
         cfg,
@@ -124,6 +126,7 @@ def _tiny_config(episodes, **kw):
         num_envs=2,
         batch_size=32,
         capacity=20000,
+        expert_label_capacity=20000,
         threads=1,
         **kw,
     )
@@ -194,3 +197,60 @@ def test_killed_run_resumes_at_its_checkpoint(tmp_path):
     assert final["episodes"] == 24
     assert final["agent"]["updates"] >= state["agent"]["updates"]
     assert final["env_steps"] > state["env_steps"]
+
+
+def test_a_buffer_of_some_fields_stores_and_samples_only_those(tmp_path):
+    buf = ReplayBuffer(4, (2, 3, 3), tmp_path / "labels", fields=("obs", "action"))
+    obs = np.full((2, 3, 3), 7, np.uint8)
+    buf.add(obs, np.array([0.25, -0.5], np.float32))
+    batch = buf.sample(3, np.random.default_rng(0))
+    assert set(batch) == {"obs", "action"}
+    assert (batch["obs"] == 7).all() and batch["action"][0].tolist() == [0.25, -0.5]
+    with pytest.raises(ValueError, match="obs, action"):
+        buf.add(obs, np.zeros(2), 1.0)
+
+
+def _agent_with_critic_peaked_at(best_unit: torch.Tensor, steps: int = 400) -> SACAgent:
+    """An agent whose critic has learnt Q(s, a) = -|a - best|^2 (a in unit actions)."""
+    agent = SACAgent(AgentConfig(network=TINY_NET, bc_filtered_weight=1.0), seed=0)
+    opt = torch.optim.Adam(agent.critic.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(1)
+    obs = _batch(64)["obs"]
+    with torch.no_grad():
+        f = agent.encoder(obs)
+    for _ in range(steps):
+        a = torch.rand(64, 2, generator=g) * 2 - 1
+        q1, q2 = agent.critic(f, a)
+        target = -(a - best_unit).pow(2).sum(-1)
+        loss = torch.nn.functional.mse_loss(q1, target) + torch.nn.functional.mse_loss(q2, target)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return agent, obs, f
+
+
+def test_q_filter_keeps_the_bc_term_only_where_the_expert_action_is_better():
+    best = torch.tensor([0.8, 0.8])
+    agent, obs, f = _agent_with_critic_peaked_at(best)
+    good = {"obs": obs, "action": agent.actor.scale(best.expand(64, 2))}
+    bad = {"obs": obs, "action": agent.actor.scale(-best.expand(64, 2))}
+    kept_good = agent._update_actor(f, good)["bc_kept"]
+    agent = _agent_with_critic_peaked_at(best)[0]
+    kept_bad = agent._update_actor(f, bad)["bc_kept"]
+    # The untrained actor's mean is near 0: (0.8, 0.8) beats it, (-0.8, -0.8) does not.
+    assert kept_good > 0.9
+    assert kept_bad < 0.1
+
+
+def test_visited_states_are_labelled_with_the_expert_action(tmp_path):
+    cfg = _tiny_config(4, demo_episodes=0, bc_pretrain_updates=0, expert_label_prob=1.0)
+    trainer = Trainer(cfg, tmp_path / "run", seed=5)
+    trainer._start_envs()
+    trainer.label_visited_states()
+    expected = [expert_action(env, trainer.expert, skip_no_path=True) for env in trainer.envs]
+    expected = [a for a in expected if a is not None]
+    assert len(trainer.labels) == len(expected) > 0
+    stored = trainer.labels.arrays["action"][: len(expected)]
+    np.testing.assert_allclose(stored, np.stack(expected))
+    assert (trainer.labels.arrays["obs"][0] == trainer.obs[0]).all()
+    assert np.abs(stored).sum() > 0  # the open-room expert drives

@@ -7,7 +7,8 @@
 - the encoder is trained by the critic loss only; the actor sees detached features;
 - RAD: a random shift before every encoder pass; DrQ: additionally the critic target
   averaged over K augmentations and the Q loss over M;
-- optional behaviour-cloning term on demonstrations, decaying to zero.
+- optional behaviour-cloning terms on demonstrations: one decaying to zero, one lasting
+  but Q-filtered (applied only where Q(s, a_expert) > Q(s, actor mean)).
 """
 
 from __future__ import annotations
@@ -61,6 +62,13 @@ class AgentConfig:
     """Initial weight of the behaviour-cloning loss on demonstrations."""
     bc_decay_updates: int = 20000
     """Updates over which the BC weight decays linearly to zero."""
+    critic_warmup_updates: int = 0
+    """Updates at the start of SAC in which only the critic learns: it first values the
+    (behaviour-cloned) policy it is given, before the actor follows its gradient."""
+    bc_filtered_weight: float = 0.0
+    """Weight of a lasting BC term that counts only where the critic rates the expert's
+    action above the actor's (a Q-filter): the expert is followed where it is better,
+    and overruled where it is not (e.g. the shortest path walking into a pedestrian)."""
     network: NetworkConfig = field(default_factory=NetworkConfig)
 
 
@@ -190,7 +198,8 @@ class SACAgent:
             critic_loss=critic_loss.item(), q=q1.mean().item(), target=target.mean().item()
         )
 
-        if self.updates % cfg.actor_update_every == 0:
+        warming = self.updates < cfg.critic_warmup_updates
+        if self.updates % cfg.actor_update_every == 0 and not warming:
             metrics.update(self._update_actor(f[:b].detach(), demo))
         if self.updates % cfg.target_update_every == 0:
             self.soft_update()
@@ -202,6 +211,9 @@ class SACAgent:
             return 0.0
         return self.cfg.bc_weight * max(0.0, 1.0 - self.updates / self.cfg.bc_decay_updates)
 
+    def bc_active(self) -> bool:
+        return self.bc_weight() > 0 or self.cfg.bc_filtered_weight > 0
+
     def _update_actor(self, features: torch.Tensor, demo) -> dict[str, float]:
         with self._autocast():
             a, logp, _ = self.actor.sample(features)
@@ -209,16 +221,25 @@ class SACAgent:
         logp = logp.float()
         actor_loss = (self.alpha * logp - torch.min(q1, q2)).mean()
         out = {}
-        w = self.bc_weight()
-        if demo is not None and w > 0:
+        w, wf = self.bc_weight(), self.cfg.bc_filtered_weight
+        if demo is not None and (w > 0 or wf > 0):
+            target_unit = self.actor.unscale(demo["action"]).clamp(-0.999, 0.999)
             with torch.no_grad(), self._autocast():
                 fd = self.encoder(self._prep(self._aug(demo["obs"], 1)))
             with self._autocast():
                 mu, _ = self.actor(fd)
             pred = torch.tanh(mu.float())
-            bc = F.mse_loss(pred, self.actor.unscale(demo["action"]).clamp(-0.999, 0.999))
+            err = (pred - target_unit).pow(2).mean(-1)
+            bc = err.mean()
             actor_loss = actor_loss + w * bc
             out["bc_loss"] = bc.item()
+            if wf > 0:
+                with torch.no_grad(), self._autocast():
+                    qe = torch.min(*self.critic(fd, target_unit))
+                    qp = torch.min(*self.critic(fd, pred.detach()))
+                keep = (qe > qp).float()
+                actor_loss = actor_loss + wf * (keep * err).mean()
+                out["bc_kept"] = keep.mean().item()
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.actor_opt.step()

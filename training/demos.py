@@ -14,9 +14,15 @@ from services.inference.planners.shortest_path import ShortestPathPlanner
 from training.env import PolarNavEnv
 
 
-def expert_action(env: PolarNavEnv, planner: ShortestPathPlanner) -> np.ndarray:
+def expert_action(
+    env: PolarNavEnv, planner: ShortestPathPlanner, skip_no_path: bool = False
+) -> np.ndarray | None:
+    """The planner's (v, w) in the env's current state. With ``skip_no_path``, None where
+    it finds no path (its stop there is not a demonstration worth imitating)."""
     r = env.robot
     out = planner.plan(
         PlannerInput(env.last_costmap, r.x, r.y, r.yaw, r.v, r.w, env.episode.waypoint)
     )
+    if skip_no_path and out.info.get("status") == "no_path":
+        return None
     return np.array([out.v, out.w], np.float32)

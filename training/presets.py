@@ -9,6 +9,7 @@ from dataclasses import dataclass, field, replace
 from common.polar import StateParams
 from services.inference.policy import NetworkConfig
 from training.agent import AgentConfig
+from sim.scenarios.training import GeneratorParams
 from training.env import EnvParams
 
 
@@ -36,6 +37,11 @@ class TrainConfig:
     """Episodes of the shortest-path planner stored as demonstrations (0: none)."""
     bc_pretrain_updates: int = 0
     """Behaviour-cloning updates of encoder + actor on demonstrations before SAC."""
+    expert_label_prob: float = 0.0
+    """Chance that a state the agent visits is labelled with the shortest-path planner's
+    action (DAgger-style), for the BC terms; 0: only the demonstration episodes."""
+    expert_label_capacity: int = 300_000
+    """Labelled states kept (memory-mapped, oldest overwritten)."""
     checkpoint_every_s: float = 300.0
     """Seconds between atomic checkpoints."""
     threads: int = 2
@@ -51,8 +57,12 @@ def _paper() -> TrainConfig:
 
 
 def _edge_cpu() -> TrainConfig:
+    # 64 angle rows (5.6 degrees) and inflated costs at gamma 10: imitating the shortest-path
+    # planner (DAgger, 40 tight-turn/doorway episodes) went from 6/40 and 24/40 successes
+    # at 32 rows, gamma 1, to 19/40 and 39/40 (docs/results.md).
+    state = StateParams(n_angle=64, n_range=32, cost_gamma=10.0)
     net = NetworkConfig(
-        obs_shape=(2, 32, 32), conv_strides=(2, 2, 1, 1), hidden_dim=256, mlp_layers=3
+        obs_shape=(2, 64, 32), conv_strides=(2, 2, 1, 1), hidden_dim=256, mlp_layers=3
     )
     agent = AgentConfig(
         algo="drq",
@@ -65,15 +75,28 @@ def _edge_cpu() -> TrainConfig:
         bf16=None,  # measured: bf16 + channels-last 1.3x fp32 for this DrQ on AVX-512 BF16
         channels_last=None,
         bc_decay_updates=30000,
+        bc_filtered_weight=4.0,
+        critic_warmup_updates=2000,
     )
+    # The narrow families are where the first shipped run failed: train on more of them
+    # (evaluation keeps the generator's default mix).
+    weights = {
+        "open": 0.1,
+        "doorway": 0.25,
+        "tight_turn": 0.3,
+        "obstacle_in_way": 0.15,
+        "moving_obstacle": 0.2,
+    }
+    env = EnvParams(state=state, generator=GeneratorParams(family_weights=weights))
     return TrainConfig(
         agent=agent,
-        env=EnvParams(),
+        env=env,
         num_envs=4,
         updates_per_step=1.0,
         n_step=3,
         demo_episodes=400,
         bc_pretrain_updates=3000,
+        expert_label_prob=0.5,
     )
 
 
@@ -81,9 +104,13 @@ def _edge_cpu_pure() -> TrainConfig:
     cfg = _edge_cpu()
     return replace(
         cfg,
-        agent=replace(cfg.agent, alpha_min=0.0, bc_weight=0.0),
+        agent=replace(
+            cfg.agent, alpha_min=0.0, bc_weight=0.0, bc_filtered_weight=0.0, critic_warmup_updates=0
+        ),
+        env=EnvParams(state=cfg.env.state),
         n_step=1,
         demo_episodes=0,
+        expert_label_prob=0.0,
         bc_pretrain_updates=0,
     )
 
@@ -100,6 +127,7 @@ def _smoke() -> TrainConfig:
         capacity=20000,
         demo_episodes=4,
         bc_pretrain_updates=50,
+        expert_label_capacity=5000,
         threads=1,
     )
 

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 FIELDS = ("obs", "next_obs", "action", "reward", "not_done", "discount")
+_ADD_ORDER = ("obs", "action", "reward", "next_obs", "not_done", "discount")  # as emitted
 
 
 class ReplayBuffer:
@@ -23,8 +24,11 @@ class ReplayBuffer:
         obs_shape: tuple[int, ...],
         directory: Path | None = None,
         obs_dtype=np.uint8,
+        fields: tuple[str, ...] = FIELDS,
     ):
+        """``fields``: a subset of FIELDS, in that order (expert labels keep obs + action)."""
         self.capacity = int(capacity)
+        self.fields = tuple(fields)
         self.size = 0
         self.ptr = 0
         shapes = {
@@ -37,7 +41,7 @@ class ReplayBuffer:
         }
         dtypes = {"obs": obs_dtype, "next_obs": obs_dtype}
         self.arrays: dict[str, np.ndarray] = {}
-        for name in FIELDS:
+        for name in self.fields:
             shape = (self.capacity, *shapes[name])
             dtype = dtypes.get(name, np.float32)
             if directory is None:
@@ -51,15 +55,15 @@ class ReplayBuffer:
     def __len__(self) -> int:
         return self.size
 
-    def add(self, obs, action, reward, next_obs, not_done, discount) -> None:
+    def add(self, *values) -> None:
+        """One transition: (obs, action, reward, next_obs, not_done, discount), or the
+        values of this buffer's ``fields`` in FIELDS order when it keeps a subset."""
         i = self.ptr
-        a = self.arrays
-        a["obs"][i] = obs
-        a["next_obs"][i] = next_obs
-        a["action"][i] = action
-        a["reward"][i] = reward
-        a["not_done"][i] = not_done
-        a["discount"][i] = discount
+        names = _ADD_ORDER if self.fields == FIELDS else self.fields
+        if len(values) != len(names):
+            raise ValueError(f"expected {len(names)} values ({', '.join(names)}), got {len(values)}")
+        for name, value in zip(names, values, strict=True):
+            self.arrays[name][i] = value
         self.ptr = (self.ptr + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 

@@ -65,6 +65,13 @@ class Trainer:
         shape = self.envs[0].observation_space.shape
         self.replay = ReplayBuffer(cfg.capacity, shape, self.out / "replay")
         self.demos = ReplayBuffer(max(1, cfg.demo_episodes * 200), shape, self.out / "demos")
+        self.labels = ReplayBuffer(
+            cfg.expert_label_capacity if cfg.expert_label_prob > 0 else 1,
+            shape,
+            self.out / "labels",
+            fields=("obs", "action"),
+        )
+        self.expert = ShortestPathPlanner(cfg.env.limits)
         self.rng = np.random.default_rng([self.seed, 7])
         self.episodes = 0
         self.env_steps = 0
@@ -98,6 +105,7 @@ class Trainer:
             "agent": self.agent.state_dict(),
             "replay": self.replay.state(),
             "demos": self.demos.state(),
+            "labels": self.labels.state(),
             "episodes": self.episodes,
             "env_steps": self.env_steps,
             "wall_s": self.wall_s,
@@ -120,6 +128,7 @@ class Trainer:
         self.agent.load_state_dict(state["agent"])
         self.replay.restore(state["replay"])
         self.demos.restore(state["demos"])
+        self.labels.restore(state.get("labels", {"size": 0, "ptr": 0}))
         self.episodes, self.env_steps = state["episodes"], state["env_steps"]
         self.wall_s, self.recent, self.phase = state["wall_s"], state["recent"], state["phase"]
         self.rng.bit_generator.state = pickle.loads(state["rng"])
@@ -216,19 +225,36 @@ class Trainer:
 
     def collect_demonstrations(self) -> None:
         self.phase = "demos"
-        planner = ShortestPathPlanner(self.cfg.env.limits)
         self._demo_episode: dict[int, list] = {}
         target = self.episodes + min(self.cfg.demo_episodes, self.cfg.episodes)
         while self.episodes < target:
-            actions = np.stack([expert_action(env, planner) for env in self.envs])
+            actions = np.stack([expert_action(env, self.expert) for env in self.envs])
             t0 = time.perf_counter()
             self._step_envs(actions, store_demo=True)
             self.wall_s += time.perf_counter() - t0
             self._report()
 
+    def label_visited_states(self) -> None:
+        """Store some of the states the agent is in with the expert's action (DAgger):
+        the BC terms then also cover the states the agent's own mistakes lead to."""
+        p = self.cfg.expert_label_prob
+        for i, env in enumerate(self.envs):
+            if p > 0 and self.rng.random() < p:
+                action = expert_action(env, self.expert, skip_no_path=True)
+                if action is not None:
+                    self.labels.add(self.obs[i], action)
+
     def demo_batch(self):
-        # Half a batch of demonstrations is enough for the BC term and halves its cost.
-        return self.demos.sample(max(1, self.cfg.batch_size // 2), self.rng, self.device)
+        # Half a batch of expert actions is enough for the BC terms and halves their cost;
+        # it is split between demonstration episodes and labelled visited states.
+        n = max(1, self.cfg.batch_size // 2)
+        if not len(self.labels):
+            return self.demos.sample(n, self.rng, self.device)
+        if not len(self.demos):
+            return self.labels.sample(n, self.rng, self.device)
+        a = self.demos.sample(n // 2, self.rng, self.device)
+        b = self.labels.sample(n - n // 2, self.rng, self.device)
+        return {k: torch.cat([a[k], b[k]]) for k in ("obs", "action")}
 
     def run(self, resume: bool = False) -> dict:
         cfg = self.cfg
@@ -259,13 +285,15 @@ class Trainer:
             if learning:
                 self.phase = "sac"
                 actions = self.agent.act(np.stack(self.obs), sample=True)
+                self.label_visited_states()
             else:
                 actions = np.stack([env.action_space.sample() for env in self.envs])
             self._step_envs(actions)
             if learning and len(self.replay) >= cfg.batch_size:
                 credit += cfg.updates_per_step
                 while credit >= 1.0:
-                    demo = self.demo_batch() if len(self.demos) and self.agent.bc_weight() else None
+                    has_expert = len(self.demos) or len(self.labels)
+                    demo = self.demo_batch() if has_expert and self.agent.bc_active() else None
                     self.metrics = self.agent.update(
                         self.replay.sample(cfg.batch_size, self.rng, self.device), demo
                     )

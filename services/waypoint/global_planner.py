@@ -24,7 +24,7 @@ from scipy.ndimage import uniform_filter1d
 
 from common.costmap import INSCRIBED, LETHAL, UNKNOWN, CostmapGrid, CostmapParams, inflate
 from common.grid import OccupancyGrid
-from common.gridpath import PotentialField, navfn_costs
+from common.gridpath import navfn_costs, shortest_path
 
 # Occupancy at or above which a static-map cell is lethal (as LayeredCostmap.static_layer).
 STATIC_LETHAL = 65
@@ -120,7 +120,7 @@ class GlobalPlanner:
         goal_ok = _nearest_passable(costs, goal, radius)
         if goal_ok is None:
             return GlobalPlan("goal_blocked", _no_points(), costmap, start_ok, goal)
-        cells = PotentialField(costs, start_ok).path_to(goal_ok)
+        cells = shortest_path(costs, start_ok, goal_ok)
         if len(cells) == 0:
             return GlobalPlan("no_path", _no_points(), costmap, start_ok, goal_ok)
         px, py = costmap.cell_to_world(cells[:, 0], cells[:, 1])

@@ -21,7 +21,7 @@ from pydantic import BaseModel, Field
 from common.costmap import INSCRIBED, CostmapParams, inflate
 from common.geometry import wrap_angle
 from common.grid import OccupancyGrid, empty_grid
-from common.gridpath import PotentialField, navfn_costs, path_length, point_along
+from common.gridpath import PotentialField, navfn_costs, path_length, point_along, shortest_path
 from sim.shapes import border_walls, fill_box, fill_disc, fill_segment
 from sim.world import MovingObstacle, World
 
@@ -145,7 +145,7 @@ class TrainingScenarioGenerator:
         goal_cell = _cell(grid, target)
         if cost[goal_cell] >= INSCRIBED or cost[start_cell] >= INSCRIBED:
             raise InfeasibleLayout("start or target too close to an obstacle")
-        cells = PotentialField(navfn_costs(cost), start_cell).path_to(goal_cell)
+        cells = shortest_path(navfn_costs(cost), start_cell, goal_cell)
         if len(cells) < 2:
             raise InfeasibleLayout("no global path")
         xs, ys = grid.cell_to_world(cells[:, 0], cells[:, 1])
@@ -170,7 +170,7 @@ class TrainingScenarioGenerator:
         s, g = _cell(grid, start), _cell(grid, waypoint)
         if not (np.isfinite(costs[s]) and np.isfinite(costs[g])):
             raise InfeasibleLayout("start or waypoint without clearance")
-        if not PotentialField(costs, s).reachable(g):
+        if not PotentialField(costs, s, ends=[g]).reachable(g):
             raise InfeasibleLayout("no clear path in the true world")
 
     def _pedestrian(self, path: np.ndarray, s_wp: float, rng) -> MovingObstacle:

@@ -32,7 +32,7 @@ import numpy as np
 from common.costmap import CostmapParams, inflate
 from common.geometry import wrap_angle
 from common.grid import OccupancyGrid, empty_grid, save_map
-from common.gridpath import PotentialField, navfn_costs, path_length, point_along
+from common.gridpath import navfn_costs, path_length, point_along, shortest_path
 from sim.shapes import border_walls, fill_box, fill_segment
 from sim.world import MovingObstacle, World
 
@@ -199,7 +199,7 @@ def plan_path(
     costs = navfn_costs(inflate(grid.occupied(), costmap or CostmapParams()))
     s_row, s_col = grid.world_to_cell(start[0], start[1])
     g_row, g_col = grid.world_to_cell(goal[0], goal[1])
-    cells = PotentialField(costs, (int(s_row), int(s_col))).path_to((int(g_row), int(g_col)))
+    cells = shortest_path(costs, (int(s_row), int(s_col)), (int(g_row), int(g_col)))
     if len(cells) < 2:
         raise ValueError(f"no global path from {start[:2]} to {goal[:2]}")
     xs, ys = grid.cell_to_world(cells[:, 0], cells[:, 1])

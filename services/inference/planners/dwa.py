@@ -228,8 +228,14 @@ class DWAPlanner(LocalPlanner):
         passable = grid.data < INSCRIBED
         if _inside(grid, inp.x, inp.y):
             passable[tuple(grid.world_to_cell(inp.x, inp.y))] = True  # ROS: cells under the robot
-        path_dist = _distance_grid(passable, grid, plan)
-        goal_dist = _distance_grid(passable, grid, goal[None])
+        # The distances are read only where rollouts and their forward points fall: the
+        # searches stop once those cells are settled.
+        fpd = p.forward_point_distance
+        fx, fy = xs[:, -1] + fpd * np.cos(yaws[:, -1]), ys[:, -1] + fpd * np.sin(yaws[:, -1])
+        needed = _needed_cells(grid, passable, [(xs, ys), (fx, fy)] if fpd > 0 else [(xs, ys)])
+        map_grid = _MapGrid(grid, passable, needed)
+        path_dist = map_grid.distances(plan)
+        goal_dist = map_grid.distances(goal[None])
 
         # Path and goal distance along the whole rollout: unreachable anywhere is invalid.
         on_path = _sample(path_dist, grid, xs, ys)
@@ -239,15 +245,13 @@ class DWAPlanner(LocalPlanner):
         gdist = p.goal_distance_bias * grid.resolution
         total = pdist * on_path[:, -1] + gdist * to_goal[:, -1]
 
-        fpd = p.forward_point_distance
         if fpd > 0:
-            fx, fy = xs[:, -1] + fpd * np.cos(yaws[:, -1]), ys[:, -1] + fpd * np.sin(yaws[:, -1])
             reachable &= _inside(grid, fx, fy)  # ROS: a scoring point off the map is invalid
             # goal_front: the nose is drawn to a point fpd beyond the local goal, seen from the
             # robot (ROS: the robot's final position before any turn on the spot).
             bearing = math.atan2(goal[1] - inp.y, goal[0] - inp.x)
             front_goal = goal + fpd * np.array([math.cos(bearing), math.sin(bearing)])
-            front_dist = _distance_grid(passable, grid, front_goal[None])
+            front_dist = map_grid.distances(front_goal[None])
             total = total + gdist * _capped(_sample(front_dist, grid, fx, fy), grid)
             # alignment: the nose on the plan, except near the goal where it destabilises.
             if math.hypot(goal[0] - inp.x, goal[1] - inp.y) > fpd:
@@ -293,18 +297,53 @@ def _capped(dist: np.ndarray, grid: CostmapGrid) -> np.ndarray:
     return np.where(np.isfinite(dist), dist, float(grid.data.size))
 
 
-def _distance_grid(passable: np.ndarray, grid: CostmapGrid, targets: np.ndarray) -> np.ndarray:
-    """MapGrid distance in cells from the target points' cells: 4-connected steps through
-    passable cells (targets themselves expand even when blocked, as in ROS); inf elsewhere."""
-    row, col = grid.world_to_cell(targets[:, 0], targets[:, 1])
-    inside = _inside(grid, targets[:, 0], targets[:, 1])
-    if not inside.any():
-        return np.full(passable.shape, np.inf)
-    seeds = np.unique(np.stack([row[inside], col[inside]], axis=-1), axis=0)
-    steps = np.where(passable, 1.0, np.inf)
-    steps[seeds[:, 0], seeds[:, 1]] = 1.0
-    cumulative, _ = MCP(steps, fully_connected=False).find_costs(seeds.tolist())
-    return cumulative - 1.0  # MCP counts the start cell
+def _needed_cells(grid: CostmapGrid, passable: np.ndarray, points) -> list[tuple[int, int]]:
+    """The distinct passable cells under the given (x, y) point arrays: the only cells whose
+    distances are read (a blocked one reads inf from any search)."""
+    cols = passable.shape[1]
+    flat = []
+    for x, y in points:
+        inside = _inside(grid, x, y)
+        row, col = grid.world_to_cell(x[inside], y[inside])
+        flat.append((row * cols + col).ravel())
+    index = np.unique(np.concatenate(flat))  # 1-D: far cheaper than unique rows
+    index = index[passable.ravel()[index]]
+    return np.stack(np.divmod(index, cols), axis=-1).tolist()
+
+
+class _MapGrid:
+    """MapGrid distances in cells from target points' cells: 4-connected steps through
+    passable cells (targets themselves expand even when blocked, as in ROS); inf elsewhere.
+
+    The searches stop once the ``ends`` cells are settled (exact there only). One search
+    object serves every call whose seeds are passable (the usual case); building it is a
+    good part of a search's cost.
+    """
+
+    def __init__(self, grid: CostmapGrid, passable: np.ndarray, ends: list | None = None):
+        self.grid, self.passable, self.ends = grid, passable, ends or None
+        self._steps = np.where(passable, 1.0, np.inf)
+        self._shared: MCP | None = None
+
+    def distances(self, targets: np.ndarray) -> np.ndarray:
+        grid, passable = self.grid, self.passable
+        row, col = grid.world_to_cell(targets[:, 0], targets[:, 1])
+        inside = _inside(grid, targets[:, 0], targets[:, 1])
+        if not inside.any():
+            return np.full(passable.shape, np.inf)
+        cols = passable.shape[1]
+        flat = np.unique(row[inside] * cols + col[inside])
+        seeds = np.stack(np.divmod(flat, cols), axis=-1)
+        if passable.ravel()[flat].all():
+            if self._shared is None:
+                self._shared = MCP(self._steps, fully_connected=False)
+            mcp = self._shared
+        else:
+            steps = self._steps.copy()
+            steps[seeds[:, 0], seeds[:, 1]] = 1.0
+            mcp = MCP(steps, fully_connected=False)
+        cumulative, _ = mcp.find_costs(seeds.tolist(), ends=self.ends)
+        return cumulative - 1.0  # MCP counts the start cell
 
 
 def _local_plan(

@@ -14,7 +14,7 @@ from pydantic import BaseModel, Field
 
 from common.costmap import INSCRIBED, CostmapGrid
 from common.geometry import distance_and_bearing
-from common.gridpath import NEUTRAL_COST, PotentialField, navfn_costs
+from common.gridpath import NEUTRAL_COST, navfn_costs, shortest_path
 from services.inference.planners.base import LocalPlanner, PlannerInput, PlannerOutput
 from sim.kinematics import DriveLimits
 
@@ -47,7 +47,7 @@ class ShortestPathPlanner(LocalPlanner):
         goal = self._goal_cell(costmap, costs, wx, wy)
         if goal is None:
             return np.zeros((0, 2))
-        cells = PotentialField(costs, (sr, sc)).path_to(goal)
+        cells = shortest_path(costs, (sr, sc), goal)
         if len(cells) == 0:
             return np.zeros((0, 2))
         px, py = costmap.cell_to_world(cells[:, 0], cells[:, 1])
