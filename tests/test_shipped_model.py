@@ -31,9 +31,11 @@ def test_shipped_policy_scores_what_its_report_says_on_fresh_held_out_episodes()
     claimed = report["overall"]["goal"]
     policy = SACPolicy.load(DEFAULT_POLICY, "cpu")
     # Seed 1 of the eval split: episodes the report (seed 0) did not use, nor did training.
-    results = run_episodes(policy_actor(policy), 100, seed=1,
-                           params=env_params_for(policy.meta), num_envs=10)
+    results = run_episodes(
+        policy_actor(policy), 100, seed=1, params=env_params_for(policy.meta), num_envs=10
+    )
     successes = sum(r["outcome"] == "goal" for r in results)
     lo, hi = wilson_interval(successes, len(results))
     assert lo <= claimed["ci95"][1] and hi >= claimed["ci95"][0], (
-        f"{successes}/100 here against {claimed['rate']:.3f} reported")
+        f"{successes}/100 here against {claimed['rate']:.3f} reported"
+    )

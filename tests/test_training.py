@@ -16,9 +16,9 @@ import torch
 from services.inference.policy import NetworkConfig, SACPolicy, policy_blob
 from training.agent import AgentConfig, SACAgent
 from training.augment import random_shift
+from training.demos import expert_action
 from training.evaluate import env_params_for, policy_actor, run_episodes, wilson_interval
 from training.presets import preset
-from training.demos import expert_action
 from training.replay import NStepAccumulator, ReplayBuffer
 from training.train import Trainer
 

@@ -8,8 +8,8 @@ from dataclasses import dataclass, field, replace
 
 from common.polar import StateParams
 from services.inference.policy import NetworkConfig
-from training.agent import AgentConfig
 from sim.scenarios.training import GeneratorParams
+from training.agent import AgentConfig
 from training.env import EnvParams
 
 

@@ -61,7 +61,8 @@ class ReplayBuffer:
         i = self.ptr
         names = _ADD_ORDER if self.fields == FIELDS else self.fields
         if len(values) != len(names):
-            raise ValueError(f"expected {len(names)} values ({', '.join(names)}), got {len(values)}")
+            wanted = ", ".join(names)
+            raise ValueError(f"expected {len(names)} values ({wanted}), got {len(values)}")
         for name, value in zip(names, values, strict=True):
             self.arrays[name][i] = value
         self.ptr = (self.ptr + 1) % self.capacity

@@ -75,8 +75,7 @@ def run(args) -> int:
     if not sent:
         key = keys.robot_key(goal.robot_id, Topic.GOAL, prefix=_prefix())
         print(
-            f"sacplanner goal: nobody subscribes to {key} "
-            "(is the waypoint service running?)",
+            f"sacplanner goal: nobody subscribes to {key} (is the waypoint service running?)",
             file=sys.stderr,
         )
         return 1

@@ -40,5 +40,7 @@ class SACPlanner(LocalPlanner):
             return []
         states = [self.state(i) for i in inputs]
         actions = self.policy.act(np.stack([s.image for s in states]))
-        return [PlannerOutput(float(a[0]), float(a[1]), lost_sight=s.lost_sight)
-                for a, s in zip(actions, states, strict=True)]
+        return [
+            PlannerOutput(float(a[0]), float(a[1]), lost_sight=s.lost_sight)
+            for a, s in zip(actions, states, strict=True)
+        ]
