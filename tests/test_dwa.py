@@ -103,3 +103,32 @@ def test_follows_the_plan_round_an_obstacle():
     assert out.info["status"] == "ok" and out.w > 0.0
     end = out.info["trajectory"][-1]
     assert math.atan2(end[1] - 4.0, end[0] - 4.0) > 0.0
+
+
+def _search_grids():
+    """A window with a wall and a blocked box; the plan crosses the box (blocked seeds)."""
+    grid = _costmap([(5.0, 5.2, 2.0, 6.5), (2.0, 2.4, 5.0, 5.4)])
+    passable = grid.data < INSCRIBED
+    return grid, passable
+
+
+@pytest.mark.parametrize(
+    "targets",
+    [np.array([[7.0, 7.0]]), _line((1.0, 5.2), (7.5, 5.2), 80)],  # free goal; a plan over a box
+    ids=["free_seed", "blocked_seeds"],
+)
+def test_map_grid_searches_that_stop_early_agree_with_full_ones_where_read(targets):
+    from services.inference.planners.dwa import _MapGrid
+
+    grid, passable = _search_grids()
+    full = _MapGrid(grid, passable).distances(targets)
+    rng = np.random.default_rng(0)
+    rows, cols = np.nonzero(passable)
+    pick = rng.choice(len(rows), 40, replace=False)
+    ends = [(int(rows[i]), int(cols[i])) for i in pick]
+    shared = _MapGrid(grid, passable, ends)
+    first = shared.distances(targets)
+    again = shared.distances(targets)  # the reused search object gives the same answer
+    for r, c in ends:
+        assert first[r, c] == full[r, c] == again[r, c]
+    assert np.isfinite(full).sum() > np.isfinite(first).sum()  # it did stop early

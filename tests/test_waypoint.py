@@ -300,3 +300,16 @@ def test_stage_without_a_plan_holds_the_robot_still():
     assert not wp.plan_ok
     assert (wp.x, wp.y) == (5.0, 5.0)
     assert len(wp.path) == 0 and len(wp.waypoints) == 0
+
+
+def test_a_search_stopped_at_the_goal_gives_the_full_search_path():
+    from common.gridpath import PotentialField, navfn_costs, shortest_path
+
+    grid = _room()
+    costs = navfn_costs(inflate(grid.occupied(), CostmapParams()))
+    start, goal = (20, 20), (150, 40)
+    full = PotentialField(costs, start)
+    early = PotentialField(costs, start, ends=[goal])
+    assert early.potential[goal] == full.potential[goal]
+    np.testing.assert_array_equal(shortest_path(costs, start, goal), full.path_to(goal))
+    assert np.isfinite(early.potential).sum() < np.isfinite(full.potential).sum()
