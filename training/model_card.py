@@ -61,6 +61,15 @@ def write_model_card(
         f"pre-training {cfg.get('bc_pretrain_updates')} updates, BC term weight "
         f"{agent.get('bc_weight')} decaying over {agent.get('bc_decay_updates')} updates"
     )
+    labels = (
+        f"{cfg.get('expert_label_prob', 0.0):.0%} of visited states labelled with the "
+        f"shortest-path planner's action (DAgger); lasting Q-filtered BC term weight "
+        f"{agent.get('bc_filtered_weight', 0.0)}; critic-only warm-up "
+        f"{agent.get('critic_warmup_updates', 0)} updates"
+    )
+    state = meta.get("state", {})
+    weights = cfg.get("env", {}).get("generator", {}).get("family_weights", {})
+    mix = ", ".join(f"{k} {v:g}" for k, v in weights.items())
     machine = f"{platform.machine()}, {torch.get_num_threads()} torch threads, CPU only"
     eval_cmd = (
         f"sacplanner eval --policy {policy_path.as_posix()} "
@@ -70,7 +79,12 @@ def write_model_card(
         ("preset", "edge-cpu (`training/presets.py`)"),
         ("algorithm", algo),
         ("seed", meta.get("seed")),
-        ("state", f"polar {net.get('obs_shape')} (channels, angle rows, range columns), 4 m"),
+        (
+            "state",
+            f"polar {net.get('obs_shape')} (channels, angle rows, range columns), "
+            f"{state.get('max_range', 4.0)} m, inflated costs at gamma "
+            f"{state.get('cost_gamma', 1.0)}",
+        ),
         ("network", f"{conv}, {mlp}"),
         ("episodes", f"{meta.get('episodes')} (demos included)"),
         ("environment steps", meta.get("env_steps")),
@@ -79,6 +93,8 @@ def write_model_card(
         ("machine", machine),
         ("n-step / lock-step envs", f"{cfg.get('n_step')} / {cfg.get('num_envs')}"),
         ("demonstrations", demos),
+        ("expert labels", labels),
+        ("training family mix", mix),
         ("temperature floor", agent.get("alpha_min")),
     ]
     table = "\n".join(["| | |", "|---|---|"] + [f"| {k} | {v} |" for k, v in rows])

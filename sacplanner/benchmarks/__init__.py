@@ -14,6 +14,7 @@ BENCHES: dict[str, str] = {
     "env": "sacplanner.benchmarks.env_bench",
     "train": "sacplanner.benchmarks.train_bench",
     "policy": "sacplanner.benchmarks.policy_bench",
+    "imitation": "sacplanner.benchmarks.imitation_bench",
     "planners": "sacplanner.benchmarks.planners_bench",
     "ros2_latency": "sacplanner.benchmarks.ros2_latency",
     "latency": "sacplanner.benchmarks.latency_bench",
