@@ -238,8 +238,10 @@ class Trainer:
         """Store some of the states the agent is in with the expert's action (DAgger):
         the BC terms then also cover the states the agent's own mistakes lead to."""
         p = self.cfg.expert_label_prob
+        if p <= 0:
+            return
         for i, env in enumerate(self.envs):
-            if p > 0 and self.rng.random() < p:
+            if self.rng.random() < p:
                 action = expert_action(env, self.expert, skip_no_path=True)
                 if action is not None:
                     self.labels.add(self.obs[i], action)
