@@ -14,6 +14,7 @@ def run(args) -> dict:
     from common.polar import StateBuilder, StateParams
     from sacplanner.benchmarks.common import summary, time_calls
     from sacplanner.benchmarks.scene import build_scene
+    from training.presets import preset
 
     scene = build_scene()
     lp = scene.lidar.params
@@ -35,4 +36,11 @@ def run(args) -> dict:
         figures |= summary(prefix, time_calls(build, args.calls))
         if kind == "polar":
             figures["polar_shape"] = "x".join(map(str, builder.shape))
+    # The shipped policy's state (edge-cpu preset): finer angles, costs at a gamma.
+    shipped = StateBuilder(preset("edge-cpu").env.state)
+    figures |= summary(
+        "shipped_polar",
+        time_calls(lambda i: shipped.build(grids[i % n], *scene.poses[i % n], wx, wy), args.calls),
+    )
+    figures["shipped_polar_shape"] = "x".join(map(str, shipped.shape))
     return figures
