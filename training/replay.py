@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-FIELDS = ("obs", "next_obs", "action", "reward", "not_done", "discount")
-_ADD_ORDER = ("obs", "action", "reward", "next_obs", "not_done", "discount")  # as emitted
+# In the order NStepAccumulator emits a transition, which is the order add() takes.
+FIELDS = ("obs", "action", "reward", "next_obs", "not_done", "discount")
 
 
 class ReplayBuffer:
@@ -56,10 +56,9 @@ class ReplayBuffer:
         return self.size
 
     def add(self, *values) -> None:
-        """One transition: (obs, action, reward, next_obs, not_done, discount), or the
-        values of this buffer's ``fields`` in FIELDS order when it keeps a subset."""
+        """One transition: the values of this buffer's ``fields``, in that order."""
         i = self.ptr
-        names = _ADD_ORDER if self.fields == FIELDS else self.fields
+        names = self.fields
         if len(values) != len(names):
             wanted = ", ".join(names)
             raise ValueError(f"expected {len(names)} values ({wanted}), got {len(values)}")

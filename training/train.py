@@ -65,10 +65,11 @@ class Trainer:
         shape = self.envs[0].observation_space.shape
         self.replay = ReplayBuffer(cfg.capacity, shape, self.out / "replay")
         self.demos = ReplayBuffer(max(1, cfg.demo_episodes * 200), shape, self.out / "demos")
-        self.labels = ReplayBuffer(
-            cfg.expert_label_capacity if cfg.expert_label_prob > 0 else 1,
+        labelling = cfg.expert_label_prob > 0
+        self.labels = ReplayBuffer(  # an empty in-memory stand-in when labelling is off
+            cfg.expert_label_capacity if labelling else 1,
             shape,
-            self.out / "labels",
+            self.out / "labels" if labelling else None,
             fields=("obs", "action"),
         )
         self.expert = ShortestPathPlanner(cfg.env.limits)

@@ -68,8 +68,10 @@ def _probe(args, n_angle: int, n_range: int, gamma: float) -> dict[str, float]:
                 label = expert_action(env, expert, skip_no_path=True)
                 if label is not None:
                     labels.add(obs, label)
-                drive = label if expert_drives and label is not None else None
-                action = drive if drive is not None else agent.act(obs, sample=False)
+                if expert_drives and label is not None:
+                    action = label
+                else:
+                    action = agent.act(obs, sample=False)
                 obs, _, terminated, truncated, _ = env.step(action)
                 if terminated or truncated:
                     break
