@@ -67,7 +67,11 @@ def _edge_cpu() -> TrainConfig:
     agent = AgentConfig(
         algo="drq",
         network=net,
-        pad=2,
+        # A 1-pixel shift (5.6 degrees, 0.125 m): imitating the shortest-path planner on
+        # this state, +-2 pixels left 19/40 tight turns and 39/40 doorways after 4 DAgger
+        # rounds, +-1 36/40 and 39/40, none 33/40 and 40/40 (docs/results.md). A shifted
+        # polar image is a rotated or nearer world, whose right action is another one.
+        pad=1,
         k_aug=2,
         m_aug=1,
         alpha_min=0.02,

@@ -18,6 +18,12 @@ def add_arguments(parser) -> None:
         default="32x32@1,64x32@1,32x32@10,64x32@10",
         help="comma-separated ANGLExRANGE@GAMMA polar states to compare",
     )
+    parser.add_argument(
+        "--pads",
+        default="2",
+        help="comma-separated random-shift amplitudes (pixels) to compare on every state; "
+        "the shift a BC update sees (0: none)",
+    )
     parser.add_argument("--expert-episodes", type=int, default=150)
     parser.add_argument("--rounds", type=int, default=4, help="DAgger rounds")
     parser.add_argument("--round-episodes", type=int, default=60)
@@ -32,7 +38,7 @@ def _parse(spec: str) -> tuple[int, int, float]:
     return n_angle, n_range, float(gamma or 1.0)
 
 
-def _probe(args, n_angle: int, n_range: int, gamma: float) -> dict[str, float]:
+def _probe(args, n_angle: int, n_range: int, gamma: float, pad: int) -> dict[str, float]:
     from dataclasses import replace
 
     import numpy as np
@@ -52,7 +58,7 @@ def _probe(args, n_angle: int, n_range: int, gamma: float) -> dict[str, float]:
     )
     env_params = cfg.env.model_copy(update={"state": state})
     net = replace(cfg.agent.network, obs_shape=(2, n_angle, n_range))
-    agent = SACAgent(replace(cfg.agent, network=net), "cpu", 0)
+    agent = SACAgent(replace(cfg.agent, network=net, pad=pad), "cpu", 0)
     labels = ReplayBuffer(200_000, net.obs_shape, None, fields=("obs", "action"))
     rng = np.random.default_rng(0)
     expert = ShortestPathPlanner(cfg.env.limits)
@@ -118,7 +124,8 @@ def run(args) -> dict:
     }
     for spec in args.states.split(","):
         n_angle, n_range, gamma = _parse(spec)
-        name = f"{n_angle}x{n_range}_g{gamma:g}"
-        for key, value in _probe(args, n_angle, n_range, gamma).items():
-            figures[f"{name}_{key}"] = round(value, 3) if isinstance(value, float) else value
+        for pad in (int(v) for v in args.pads.split(",")):
+            name = f"{n_angle}x{n_range}_g{gamma:g}_pad{pad}"
+            for key, value in _probe(args, n_angle, n_range, gamma, pad).items():
+                figures[f"{name}_{key}"] = round(value, 3) if isinstance(value, float) else value
     return figures
