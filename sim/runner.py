@@ -6,6 +6,10 @@ messages, so what this loop measures is what the distributed system would do
 with zero network latency. As in the paper, a collision with an obstacle that is
 not in the map (the C2 box, a pedestrian) removes that obstacle so the run can
 still reach its goal; a collision with the map itself aborts the run.
+
+With a ``shield`` the robot agent's on-board safety shield filters every command
+against the tick's raw scan before it is driven, as on the deployed robot; without
+one the planner drives alone (the paper's experiment).
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import numpy as np
 from common.costmap import CostmapParams
 from common.gridpath import path_length
 from common.messages import Goal, LaserScan, Odometry
+from robot_agent.shield import SafetyShield
 from services.costmap.stage import CostmapStage
 from services.inference.planners.base import LocalPlanner
 from services.inference.stage import InferenceStage
@@ -57,6 +62,7 @@ class RunResult:
     plan_length: float = 0.0
     obstacle_trace: list[tuple[float, float, float]] = field(default_factory=list)  # x, y, r
     unexpected: list[tuple[float, float, float]] = field(default_factory=list)
+    shield_ticks: int = 0  # ticks where the shield slowed or stopped the planner's command
 
     @property
     def time(self) -> float:
@@ -85,6 +91,7 @@ class RunResult:
             "mean_abs_dw": float(np.mean(np.abs(np.diff(w)))) if len(w) > 1 else 0.0,
             "reversing_s": float(np.sum(v < -0.01) * dt),
             "spl": spl,
+            "shield_s": self.shield_ticks * dt,
         }
 
 
@@ -101,8 +108,10 @@ class ClosedLoop:
         costmap: CostmapParams | None = None,
         pose_jitter: float = 0.05,
         range_noise: float = 0.01,
+        shield: SafetyShield | None = None,
     ):
         self.scenario, self.planner, self.seed = scenario, planner, seed
+        self.shield = shield
         self.dt, self.max_time = dt, max_time
         self.limits = limits or DriveLimits()
         self.rng = np.random.default_rng(seed)
@@ -162,16 +171,22 @@ class ClosedLoop:
                 res.reached = True
                 break
             cmd = self.inference.plan(costmap, waypoint)
+            v_cmd, w_cmd = cmd.v, cmd.w
+            if self.shield is not None:
+                pose = (odom.x, odom.y, odom.yaw)
+                self.shield.set_scan(scan, pose)
+                v_cmd, w_cmd, state = self.shield.filter(v_cmd, w_cmd, pose)
+                res.shield_ticks += state != "clear"
             front = self.world.nearest_front_obstacle(
                 self.robot.x,
                 self.robot.y,
                 self.robot.yaw,
                 occ,
             )
-            res.ticks.append(self._tick(t, cmd.v, cmd.w, front, (waypoint.x, waypoint.y)))
+            res.ticks.append(self._tick(t, v_cmd, w_cmd, front, (waypoint.x, waypoint.y)))
             for ob in self.world.obstacles:
                 res.obstacle_trace.append((ob.x, ob.y, ob.radius))
-            if self._drive(cmd.v, cmd.w, res):
+            if self._drive(v_cmd, w_cmd, res):
                 break
             t += self.dt
             seq += 1

@@ -7,10 +7,13 @@ from dataclasses import replace
 
 import pytest
 
+from common.geometry import distance_and_bearing
+from robot_agent.shield import SafetyShield
 from sacplanner.cli import main
+from services.inference.planners.base import LocalPlanner, PlannerInput, PlannerOutput
 from services.inference.registry import make_planner
 from sim.runner import ClosedLoop
-from sim.scenarios.unix_maze import make_scenario
+from sim.scenarios.unix_maze import PathBox, make_scenario
 from sim.world import World
 
 
@@ -68,3 +71,36 @@ def test_scenarios_command_writes_the_table_and_figures(tmp_path):
     row = json.loads(out.read_text())["table"]["c3"]["sp"]
     assert row["runs"] == 1 and row["time"] > 10 and 0 <= row["collision_rate"] <= 1
     assert (tmp_path / "figs" / "c3_sp.png").stat().st_size > 5000
+
+
+class PursuitPlanner(LocalPlanner):
+    """Full speed at the waypoint, blind to obstacles: a planner the shield must stop."""
+
+    name = "pursuit"
+
+    def plan(self, inp: PlannerInput) -> PlannerOutput:
+        _, bearing = distance_and_bearing(inp.x, inp.y, inp.yaw, *inp.waypoint)
+        return PlannerOutput(0.5, max(-1.2, min(1.2, 2.0 * bearing)))
+
+
+def test_the_shield_in_the_loop_stops_a_planner_that_drives_into_an_unexpected_box():
+    boxed = replace(open_room(), unexpected_static=[PathBox(fraction=0.5)])
+    alone = ClosedLoop(boxed, PursuitPlanner(), seed=0, max_time=30).run()
+    assert alone.collisions and alone.collisions[0][2] == "unexpected_static"
+    assert alone.shield_ticks == 0
+
+    shielded = ClosedLoop(boxed, PursuitPlanner(), seed=0, max_time=30, shield=SafetyShield())
+    result = shielded.run()
+    assert result.collisions == [] and not result.reached  # held in front of the box
+    assert result.metrics(0.2)["shield_s"] > 5.0
+    # It drove up to the box first: the shield slows and stops, it does not freeze the robot.
+    assert result.distance > 2.0 and max(t.v for t in result.ticks) > 0.4
+
+
+def test_scenarios_command_with_shield_both_writes_both_rows(tmp_path):
+    out = tmp_path / "t.json"
+    args = ["scenarios", "--planners", "sp", "--cases", "c3", "--runs", "1", "--shield", "both"]
+    assert main([*args, "--json", str(out)]) == 0
+    rows = json.loads(out.read_text())["table"]["c3"]
+    assert set(rows) == {"sp", "sp+shield"}
+    assert rows["sp"]["shield_s"] == 0.0 and rows["sp+shield"]["runs"] == 1

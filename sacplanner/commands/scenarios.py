@@ -21,6 +21,13 @@ def register(sub) -> None:
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--figures", type=Path, default=None, help="directory for the figures")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--shield",
+        choices=("off", "on", "both"),
+        default="off",
+        help="the robot agent's safety shield between planner and drive: off (the paper's "
+        "experiment: the planner alone), on, or both (rows NAME and NAME+shield)",
+    )
     p.set_defaults(func=run)
 
 
@@ -40,22 +47,37 @@ def summarise(results) -> dict:
         "mean_abs_dw": mean("mean_abs_dw", done),
         "reversing_s": mean("reversing_s", done),
         "spl": mean("spl", ms),
+        "shield_s": mean("shield_s", ms),
     }
 
 
 def run(args) -> int:
+    from robot_agent.shield import SafetyShield
     from services.inference.registry import make_planner
     from sim.figures import plot_time_series, plot_trajectories
     from sim.runner import ClosedLoop
     from sim.scenarios.unix_maze import make_scenario
 
-    planners = {n: make_planner(n, args.policy) for n in args.planners.split(",")}
+    made = {n: make_planner(n, args.policy) for n in args.planners.split(",")}
+    variants = {"off": [False], "on": [True], "both": [False, True]}[args.shield]
+    # Row name -> (planner, shielded)
+    planners = {
+        n + ("+shield" if shielded else ""): (planner, shielded)
+        for n, planner in made.items()
+        for shielded in variants
+    }
     cases = args.cases.split(",")
     jobs = [(c, n, i) for c in cases for n in planners for i in range(args.runs)]
     results = defaultdict(list)
     for case, name, i in track(jobs, description="closed-loop runs"):
         swap = case in ("c1", "c2") and i % 2 == 1  # the paper swaps start/goal for half
-        loop = ClosedLoop(make_scenario(case, swap=swap), planners[name], seed=args.seed + i)
+        planner, shielded = planners[name]
+        loop = ClosedLoop(
+            make_scenario(case, swap=swap),
+            planner,
+            seed=args.seed + i,
+            shield=SafetyShield() if shielded else None,
+        )
         results[(case, name)].append(loop.run())
     table = {c: {n: summarise(results[(c, n)]) for n in planners} for c in cases}
     _print(table)
@@ -69,7 +91,7 @@ def run(args) -> int:
                 make_scenario(case).map,
                 rs,
                 f"{case.upper()} {name.upper()}",
-                args.figures / f"{case}_{name}.png",
+                args.figures / f"{case}_{name.replace('+', '_')}.png",
             )
         if "c3" in cases:
             series = {n: results[("c3", n)][0] for n in planners if n in ("dwa", "sac")}
@@ -94,6 +116,7 @@ def _print(table: dict) -> None:
         "|dw|",
         "reverse s",
         "SPL",
+        "shield s",
     ):
         t.add_column(col, justify="right")
     f = lambda v, d=2: "-" if v is None else f"{v:.{d}f}"  # noqa: E731
@@ -112,5 +135,6 @@ def _print(table: dict) -> None:
                 f(s["mean_abs_dw"]),
                 f(s["reversing_s"], 1),
                 f(s["spl"]),
+                f(s["shield_s"], 1),
             )
     Console().print(t)
