@@ -88,8 +88,10 @@ def test_nstep_returns_and_bootstrapping():
     assert all(o[4] == 0.0 for o in out) and out[-1][2] == 8.0 and out[-1][5] == 0.5
 
 
-def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
-    agent = SACAgent(AgentConfig(network=TINY_NET))
+@pytest.mark.parametrize("own_actor_encoder", [False, True])
+def test_checkpoint_round_trip_gives_identical_actions(tmp_path, own_actor_encoder):
+    cfg = AgentConfig(network=TINY_NET, actor_encoder=own_actor_encoder)
+    agent = SACAgent(cfg)
     for _ in range(3):
         agent.update(_batch())
     path = tmp_path / "policy.pt"
@@ -101,7 +103,7 @@ def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
     assert policy.act(obs[0]).shape == (2,)
     with pytest.raises(ValueError, match="state shape"):
         policy.act(np.zeros((1, 2, 16, 16), np.uint8))
-    restored = SACAgent(AgentConfig(network=TINY_NET), seed=5)
+    restored = SACAgent(cfg, seed=5)
     restored.load_state_dict(agent.state_dict())
     np.testing.assert_allclose(restored.act(obs, sample=False), expected, atol=1e-6)
     assert restored.updates == agent.updates
@@ -234,12 +236,60 @@ def test_q_filter_keeps_the_bc_term_only_where_the_expert_action_is_better():
     agent, obs, f = _agent_with_critic_peaked_at(best)
     good = {"obs": obs, "action": agent.actor.scale(best.expand(64, 2))}
     bad = {"obs": obs, "action": agent.actor.scale(-best.expand(64, 2))}
-    kept_good = agent._update_actor(f, good)["bc_kept"]
+    kept_good = agent._update_actor(f, obs, good)["bc_kept"]
     agent = _agent_with_critic_peaked_at(best)[0]
-    kept_bad = agent._update_actor(f, bad)["bc_kept"]
+    kept_bad = agent._update_actor(f, obs, bad)["bc_kept"]
     # The untrained actor's mean is near 0: (0.8, 0.8) beats it, (-0.8, -0.8) does not.
     assert kept_good > 0.9
     assert kept_bad < 0.1
+
+
+def _params(module: torch.nn.Module) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in module.parameters()]
+
+
+def _same(a: list[torch.Tensor], b: list[torch.Tensor]) -> bool:
+    return all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+def test_an_own_actor_encoder_learns_from_the_actor_and_bc_not_from_the_critic():
+    cfg = AgentConfig(network=TINY_NET, actor_encoder=True, bc_weight=1.0)
+    agent = SACAgent(cfg, seed=0)
+    assert agent.actor_encoder is not agent.encoder
+    batch = _batch(16)
+    demo = {"obs": batch["obs"], "action": batch["action"]}
+    agent.updates = 1  # odd: a critic-only update
+    actor_enc, critic_enc = _params(agent.actor_encoder), _params(agent.encoder)
+    agent.update(batch, demo)
+    assert _same(_params(agent.actor_encoder), actor_enc)
+    assert not _same(_params(agent.encoder), critic_enc)
+    critic_enc = _params(agent.encoder)
+    metrics = agent.update(batch, demo)  # updates == 2: the actor steps too
+    assert "bc_loss" in metrics
+    assert not _same(_params(agent.actor_encoder), actor_enc)
+    # What deployment serves is the actor's encoder, not the critic's.
+    served = agent.policy_network()
+    assert _same(_params(served.encoder), _params(agent.actor_encoder))
+    assert not _same(_params(served.encoder), _params(agent.encoder))
+    # Cloning trains the actor's encoder and hands the critic the cloned features.
+    agent.pretrain_bc(lambda: demo, 3)
+    assert _same(_params(agent.encoder), _params(agent.actor_encoder))
+    assert _same(_params(agent.encoder_target), _params(agent.actor_encoder))
+    assert not _same(_params(agent.encoder), critic_enc)
+
+
+def test_a_shared_encoder_learns_from_the_critic_only():
+    agent = SACAgent(AgentConfig(network=TINY_NET, bc_weight=1.0), seed=0)
+    assert agent.actor_encoder is agent.encoder
+    batch = _batch(16)
+    agent.updates = 2
+    agent.update(batch, {"obs": batch["obs"], "action": batch["action"]})
+    actor_only = _params(agent.encoder)
+    # An actor step alone leaves the shared encoder as the critic step left it.
+    with torch.no_grad():
+        f = agent.encoder(batch["obs"])
+    agent._update_actor(f, batch["obs"], {"obs": batch["obs"], "action": batch["action"]})
+    assert _same(_params(agent.encoder), actor_only)
 
 
 def test_visited_states_are_labelled_with_the_expert_action(tmp_path):

@@ -4,7 +4,9 @@
   (tau every ``target_update_every`` updates), actor every ``actor_update_every``;
 - learned temperature with target entropy -|A| (optionally floored, so exploration
   cannot collapse);
-- the encoder is trained by the critic loss only; the actor sees detached features;
+- the encoder is trained by the critic loss only; the actor sees detached features (or,
+  with ``actor_encoder``, the actor has an encoder of its own, trained by the actor loss
+  and the BC terms: features shaped by the critic alone lose the geometry imitation needs);
 - RAD: a random shift before every encoder pass; DrQ: additionally the critic target
   averaged over K augmentations and the Q loss over M;
 - optional behaviour-cloning terms on demonstrations: one decaying to zero, one lasting
@@ -69,6 +71,11 @@ class AgentConfig:
     """Weight of a lasting BC term that counts only where the critic rates the expert's
     action above the actor's (a Q-filter): the expert is followed where it is better,
     and overruled where it is not (e.g. the shortest path walking into a pedestrian)."""
+    actor_encoder: bool = False
+    """The actor gets its own encoder (trained by the actor loss and the BC terms) instead of
+    reading the critic's features detached (the paper's DrQ). Measured on the edge-cpu state:
+    behaviour cloning that trains the encoder copies the planner through tight turns, but
+    during SAC the critic loss reshapes a shared encoder under the cloned actor."""
     network: NetworkConfig = field(default_factory=NetworkConfig)
 
 
@@ -104,12 +111,14 @@ class SACAgent:
         self.encoder = Encoder(net).to(self.device)
         self.actor = Actor(net).to(self.device)
         self.critic = Critic(net).to(self.device)
+        # The actor's encoder: the critic's own unless configured apart.
+        self.actor_encoder = Encoder(net).to(self.device) if cfg.actor_encoder else self.encoder
         self.encoder_target = copy.deepcopy(self.encoder).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.bf16 = bf16_supported(self.device) if cfg.bf16 is None else cfg.bf16
         self.channels_last = self.bf16 if cfg.channels_last is None else cfg.channels_last
         if self.channels_last:
-            for m in (self.encoder, self.encoder_target):
+            for m in {self.encoder, self.encoder_target, self.actor_encoder}:
                 m.to(memory_format=torch.channels_last)
         self.log_alpha = torch.tensor(
             math.log(cfg.init_temperature), device=self.device, requires_grad=True
@@ -118,10 +127,14 @@ class SACAgent:
         self.critic_opt = torch.optim.Adam(
             list(self.critic.parameters()) + list(self.encoder.parameters()), lr=cfg.lr
         )
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
+        self.actor_opt = torch.optim.Adam(self._actor_parameters(), lr=cfg.lr)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr, betas=(0.5, 0.999))
         self.updates = 0
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
+
+    def _actor_parameters(self) -> list[nn.Parameter]:
+        own = list(self.actor_encoder.parameters()) if self.cfg.actor_encoder else []
+        return own + list(self.actor.parameters())
 
     # -- acting --------------------------------------------------------------------------
     @property
@@ -147,7 +160,7 @@ class SACAgent:
         if single:
             x = x[None]
         with self._autocast():
-            f = self.encoder(self._prep(x))
+            f = self.actor_encoder(self._prep(x))
             a, _, mean = self.actor.sample(f)
         out = (a if sample else mean).float().cpu().numpy()
         return out[0] if single else out
@@ -155,7 +168,7 @@ class SACAgent:
     def policy_network(self) -> PolicyNetwork:
         """A copy of encoder + actor, what deployment serves."""
         net = PolicyNetwork(self.cfg.network)
-        net.encoder.load_state_dict(self.encoder.state_dict())
+        net.encoder.load_state_dict(self.actor_encoder.state_dict())
         net.actor.load_state_dict(self.actor.state_dict())
         return net
 
@@ -179,15 +192,15 @@ class SACAgent:
 
         with torch.no_grad(), self._autocast():
             nxt = self._prep(self._aug(batch["next_obs"], k))
-            f_next = self.encoder(nxt)
-            a_next, logp_next, _ = self.actor.sample(f_next)
+            a_next, logp_next, _ = self.actor.sample(self.actor_encoder(nxt))
             tq1, tq2 = self.critic_target(self.encoder_target(nxt), self.actor.unscale(a_next))
             soft = torch.min(tq1, tq2) - self.alpha * logp_next.float()
             soft = soft.view(k, b).mean(0)
             target = batch["reward"] + batch["not_done"] * batch["discount"] * soft
 
         with self._autocast():
-            f = self.encoder(self._prep(self._aug(obs, m)))
+            seen = self._prep(self._aug(obs, m))
+            f = self.encoder(seen)
             q1, q2 = self.critic(f, a_unit.repeat(m, 1))
         tgt = target.repeat(m)
         critic_loss = F.mse_loss(q1, tgt) + F.mse_loss(q2, tgt)
@@ -200,7 +213,7 @@ class SACAgent:
 
         warming = self.updates < cfg.critic_warmup_updates
         if self.updates % cfg.actor_update_every == 0 and not warming:
-            metrics.update(self._update_actor(f[:b].detach(), demo))
+            metrics.update(self._update_actor(f[:b].detach(), seen[:b], demo))
         if self.updates % cfg.target_update_every == 0:
             self.soft_update()
         self.updates += 1
@@ -214,20 +227,35 @@ class SACAgent:
     def bc_active(self) -> bool:
         return self.bc_weight() > 0 or self.cfg.bc_filtered_weight > 0
 
-    def _update_actor(self, features: torch.Tensor, demo) -> dict[str, float]:
+    def _actor_features(self, obs: torch.Tensor, critic_features: torch.Tensor | None = None):
+        """What the actor acts on: its own encoder's features (with gradient), or the
+        critic's, detached (given, or computed here without gradient)."""
+        if self.cfg.actor_encoder:
+            return self.actor_encoder(obs)
+        if critic_features is not None:
+            return critic_features
+        with torch.no_grad():
+            return self.encoder(obs)
+
+    def _update_actor(
+        self, critic_features: torch.Tensor, obs: torch.Tensor, demo
+    ) -> dict[str, float]:
+        """``critic_features``: the critic encoder's (detached) features of the augmented
+        ``obs`` the critic was just trained on."""
         with self._autocast():
-            a, logp, _ = self.actor.sample(features)
-            q1, q2 = self.critic(features, self.actor.unscale(a))
+            a, logp, _ = self.actor.sample(self._actor_features(obs, critic_features))
+            q1, q2 = self.critic(critic_features, self.actor.unscale(a))
         logp = logp.float()
         actor_loss = (self.alpha * logp - torch.min(q1, q2)).mean()
         out = {}
         w, wf = self.bc_weight(), self.cfg.bc_filtered_weight
         if demo is not None and (w > 0 or wf > 0):
             target_unit = self.actor.unscale(demo["action"]).clamp(-0.999, 0.999)
+            demo_obs = self._prep(self._aug(demo["obs"], 1))
             with torch.no_grad(), self._autocast():
-                fd = self.encoder(self._prep(self._aug(demo["obs"], 1)))
+                fd = self.encoder(demo_obs)
             with self._autocast():
-                mu, _ = self.actor(fd)
+                mu, _ = self.actor(self._actor_features(demo_obs, fd))
             pred = torch.tanh(mu.float())
             err = (pred - target_unit).pow(2).mean(-1)
             bc = err.mean()
@@ -262,25 +290,28 @@ class SACAgent:
     def pretrain_bc(self, demo_sampler, updates: int) -> float:
         """Behaviour cloning of encoder + actor on demonstrations (before SAC). Returns the loss."""
         opt = torch.optim.Adam(
-            list(self.encoder.parameters()) + list(self.actor.parameters()), lr=self.cfg.lr
+            list(self.actor_encoder.parameters()) + list(self.actor.parameters()), lr=self.cfg.lr
         )
         loss = torch.tensor(0.0)
         for _ in range(updates):
             demo = demo_sampler()
             with self._autocast():
-                mu, _ = self.actor(self.encoder(self._prep(self._aug(demo["obs"], 1))))
+                mu, _ = self.actor(self.actor_encoder(self._prep(self._aug(demo["obs"], 1))))
             loss = F.mse_loss(
                 torch.tanh(mu.float()), self.actor.unscale(demo["action"]).clamp(-0.999, 0.999)
             )
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+        # The critic starts from the cloned features too (the same object when shared).
+        self.encoder.load_state_dict(self.actor_encoder.state_dict())
         self.encoder_target.load_state_dict(self.encoder.state_dict())
         return float(loss.item())
 
     # -- checkpoints ---------------------------------------------------------------------
     def state_dict(self) -> dict:
-        return {
+        own = {"actor_encoder": self.actor_encoder.state_dict()} if self.cfg.actor_encoder else {}
+        return own | {
             "encoder": self.encoder.state_dict(),
             "actor": self.actor.state_dict(),
             "critic": self.critic.state_dict(),
@@ -295,7 +326,8 @@ class SACAgent:
         }
 
     def load_state_dict(self, state: dict) -> None:
-        for name in ("encoder", "actor", "critic", "encoder_target", "critic_target"):
+        names = ["encoder", "actor", "critic", "encoder_target", "critic_target"]
+        for name in names + (["actor_encoder"] if self.cfg.actor_encoder else []):
             getattr(self, name).load_state_dict(state[name])
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])

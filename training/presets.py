@@ -81,6 +81,9 @@ def _edge_cpu() -> TrainConfig:
         bc_decay_updates=30000,
         bc_filtered_weight=4.0,
         critic_warmup_updates=2000,
+        # The actor's own encoder: shared, the critic loss reshapes the cloned features
+        # under the actor (run v3: tight turns 80% at 27 min, same as with +-2 px).
+        actor_encoder=True,
     )
     # The narrow families are where the first shipped run failed: train on more of them
     # (evaluation keeps the generator's default mix).
@@ -109,7 +112,13 @@ def _edge_cpu_pure() -> TrainConfig:
     return replace(
         cfg,
         agent=replace(
-            cfg.agent, alpha_min=0.0, bc_weight=0.0, bc_filtered_weight=0.0, critic_warmup_updates=0
+            cfg.agent,
+            alpha_min=0.0,
+            bc_weight=0.0,
+            bc_filtered_weight=0.0,
+            critic_warmup_updates=0,
+            actor_encoder=False,
+            pad=2,  # its reported run's shift
         ),
         env=EnvParams(state=cfg.env.state),
         n_step=1,
