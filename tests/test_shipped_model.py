@@ -30,9 +30,10 @@ def test_shipped_policy_scores_what_its_report_says_on_fresh_held_out_episodes()
     report = json.loads(Path(REPORT).read_text())
     claimed = report["overall"]["goal"]
     policy = SACPolicy.load(DEFAULT_POLICY, "cpu")
-    # Seed 1 of the eval split: episodes the report (seed 0) did not use, nor did training.
+    # Seed 2 of the eval split: episodes neither the report (seed 0) nor the checkpoint
+    # choice (seed 1) used, nor training.
     results = run_episodes(
-        policy_actor(policy), 100, seed=1, params=env_params_for(policy.meta), num_envs=10
+        policy_actor(policy), 100, seed=2, params=env_params_for(policy.meta), num_envs=10
     )
     successes = sum(r["outcome"] == "goal" for r in results)
     lo, hi = wilson_interval(successes, len(results))

@@ -157,6 +157,20 @@ def test_short_training_run_beats_random_policy(tmp_path):
 
 
 @pytest.mark.timeout(300)
+def test_a_seeded_run_is_reproducible(tmp_path):
+    """Random episodes, demonstrations, cloning and SAC: the same seed, the same weights."""
+    cfg = _tiny_config(16, demo_episodes=10, bc_pretrain_updates=50, random_episodes=2)
+    cfg = replace(cfg, agent=replace(cfg.agent, bf16=False, channels_last=False))
+    runs = [Trainer(cfg, tmp_path / f"run{i}", seed=3) for i in range(2)]
+    for trainer in runs:
+        trainer.run()
+    a, b = runs
+    assert a.agent.updates == b.agent.updates > 50 and a.env_steps == b.env_steps
+    for pa, pb in zip(a.agent.actor.parameters(), b.agent.actor.parameters(), strict=True):
+        assert torch.equal(pa, pb)
+
+
+@pytest.mark.timeout(300)
 def test_killed_run_resumes_at_its_checkpoint(tmp_path):
     out = tmp_path / "run"
     cmd = [

@@ -161,7 +161,7 @@ class SACAgent:
             x = x[None]
         with self._autocast():
             f = self.actor_encoder(self._prep(x))
-            a, _, mean = self.actor.sample(f)
+            a, _, mean = self.actor.sample(f, self.generator)
         out = (a if sample else mean).float().cpu().numpy()
         return out[0] if single else out
 
@@ -192,7 +192,7 @@ class SACAgent:
 
         with torch.no_grad(), self._autocast():
             nxt = self._prep(self._aug(batch["next_obs"], k))
-            a_next, logp_next, _ = self.actor.sample(self.actor_encoder(nxt))
+            a_next, logp_next, _ = self.actor.sample(self.actor_encoder(nxt), self.generator)
             tq1, tq2 = self.critic_target(self.encoder_target(nxt), self.actor.unscale(a_next))
             soft = torch.min(tq1, tq2) - self.alpha * logp_next.float()
             soft = soft.view(k, b).mean(0)
@@ -243,7 +243,9 @@ class SACAgent:
         """``critic_features``: the critic encoder's (detached) features of the augmented
         ``obs`` the critic was just trained on."""
         with self._autocast():
-            a, logp, _ = self.actor.sample(self._actor_features(obs, critic_features))
+            a, logp, _ = self.actor.sample(
+                self._actor_features(obs, critic_features), self.generator
+            )
             q1, q2 = self.critic(critic_features, self.actor.unscale(a))
         logp = logp.float()
         actor_loss = (self.alpha * logp - torch.min(q1, q2)).mean()

@@ -91,6 +91,7 @@ class Trainer:
         self.returns = [0.0] * len(self.envs)
         for i, env in enumerate(self.envs):
             o, _ = env.reset(seed=self._env_seed(i))
+            env.action_space.seed(self._env_seed(i))  # the random episodes: seeded too
             if next_index is not None:
                 o, _ = env.reset(options={"index": next_index[i]})
             self.obs.append(o)

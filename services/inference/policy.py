@@ -90,11 +90,13 @@ class Actor(nn.Module):
     def unscale(self, action: torch.Tensor) -> torch.Tensor:
         return (action - self.action_bias) / self.action_scale
 
-    def sample(self, features: torch.Tensor):
-        """Reparameterised sample: (action in SI units, log-prob, deterministic action)."""
+    def sample(self, features: torch.Tensor, generator: torch.Generator | None = None):
+        """Reparameterised sample: (action in SI units, log-prob, deterministic action).
+        ``generator``: the noise's source (training passes its own, for reproducible runs)."""
         mu, log_std = self(features)
         std = log_std.exp()
-        u = mu + std * torch.randn_like(mu)
+        noise = torch.randn(mu.shape, generator=generator, dtype=mu.dtype, device=mu.device)
+        u = mu + std * noise
         squashed = torch.tanh(u)
         log_prob = (-0.5 * ((u - mu) / std) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
         log_prob = log_prob - (
