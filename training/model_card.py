@@ -86,6 +86,12 @@ def write_model_card(
             f"{state.get('cost_gamma', 1.0)}",
         ),
         ("network", f"{conv}, {mlp}"),
+        (
+            "actor encoder",
+            "its own, trained by the actor loss and the BC terms"
+            if agent.get("actor_encoder")
+            else "the critic's, features detached (the paper's DrQ)",
+        ),
         ("episodes", f"{meta.get('episodes')} (demos included)"),
         ("environment steps", meta.get("env_steps")),
         ("gradient updates", meta.get("updates")),
