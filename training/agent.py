@@ -227,15 +227,10 @@ class SACAgent:
     def bc_active(self) -> bool:
         return self.bc_weight() > 0 or self.cfg.bc_filtered_weight > 0
 
-    def _actor_features(self, obs: torch.Tensor, critic_features: torch.Tensor | None = None):
-        """What the actor acts on: its own encoder's features (with gradient), or the
-        critic's, detached (given, or computed here without gradient)."""
-        if self.cfg.actor_encoder:
-            return self.actor_encoder(obs)
-        if critic_features is not None:
-            return critic_features
-        with torch.no_grad():
-            return self.encoder(obs)
+    def _actor_features(self, obs: torch.Tensor, critic_features: torch.Tensor) -> torch.Tensor:
+        """What the actor acts on: its own encoder's features of ``obs`` (with gradient), or
+        the critic's, detached, as given."""
+        return self.actor_encoder(obs) if self.cfg.actor_encoder else critic_features
 
     def _update_actor(
         self, critic_features: torch.Tensor, obs: torch.Tensor, demo

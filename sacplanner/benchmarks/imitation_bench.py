@@ -20,9 +20,9 @@ def add_arguments(parser) -> None:
     )
     parser.add_argument(
         "--pads",
-        default="2",
+        default=None,
         help="comma-separated random-shift amplitudes (pixels) to compare on every state; "
-        "the shift a BC update sees (0: none)",
+        "the shift a BC update sees (0: none; default: the edge-cpu preset's)",
     )
     parser.add_argument("--expert-episodes", type=int, default=150)
     parser.add_argument("--rounds", type=int, default=4, help="DAgger rounds")
@@ -117,14 +117,17 @@ def _probe(args, n_angle: int, n_range: int, gamma: float, pad: int) -> dict[str
 def run(args) -> dict:
     import torch
 
+    from training.presets import preset
+
     torch.set_num_threads(args.threads)
     figures: dict = {
         "eval_episodes_per_family": args.eval_episodes,
         "dagger_rounds": args.rounds,
     }
+    pads = [int(v) for v in args.pads.split(",")] if args.pads else [preset("edge-cpu").agent.pad]
     for spec in args.states.split(","):
         n_angle, n_range, gamma = _parse(spec)
-        for pad in (int(v) for v in args.pads.split(",")):
+        for pad in pads:
             name = f"{n_angle}x{n_range}_g{gamma:g}_pad{pad}"
             for key, value in _probe(args, n_angle, n_range, gamma, pad).items():
                 figures[f"{name}_{key}"] = round(value, 3) if isinstance(value, float) else value
