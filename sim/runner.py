@@ -173,9 +173,9 @@ class ClosedLoop:
             cmd = self.inference.plan(costmap, waypoint)
             v_cmd, w_cmd = cmd.v, cmd.w
             if self.shield is not None:
-                pose = (odom.x, odom.y, odom.yaw)
-                self.shield.set_scan(scan, pose)
-                v_cmd, w_cmd, state = self.shield.filter(v_cmd, w_cmd, pose)
+                # The scan is this tick's, taken where the robot stands: no motion to undo.
+                self.shield.set_scan(scan)
+                v_cmd, w_cmd, state = self.shield.filter(v_cmd, w_cmd)
                 res.shield_ticks += state != "clear"
             front = self.world.nearest_front_obstacle(
                 self.robot.x,
