@@ -31,18 +31,34 @@ class MovingObstacle:
     _target: int = 0
     _elapsed: float = 0.0
 
-    def step(self, dt: float, robots: list[tuple[float, float]]) -> None:
-        self._elapsed += dt
+    def _heading_to_target(self, robots: list[tuple[float, float]]):
+        """(tx, ty, dist) of the waypoint it walks to now, or None while it stands: before
+        its start, after its last waypoint, or held by a robot in front of it."""
         if self._elapsed < self.start_delay or self._target >= len(self.waypoints):
-            return
+            return None
         tx, ty = self.waypoints[self._target]
-        dx, dy = tx - self.x, ty - self.y
-        dist = math.hypot(dx, dy)
+        dist = math.hypot(tx - self.x, ty - self.y)
         if self.stop_distance is not None and dist > 1e-9:
             for rx, ry in robots:
-                ahead = ((rx - self.x) * dx + (ry - self.y) * dy) / dist
+                ahead = ((rx - self.x) * (tx - self.x) + (ry - self.y) * (ty - self.y)) / dist
                 if ahead > 0 and math.hypot(rx - self.x, ry - self.y) < self.stop_distance:
-                    return
+                    return None
+        return tx, ty, dist
+
+    def velocity(self, robots: list[tuple[float, float]]) -> tuple[float, float]:
+        """Its velocity now (m/s), as the next step would move it."""
+        heading = self._heading_to_target(robots)
+        if heading is None or heading[2] <= 1e-9:
+            return 0.0, 0.0
+        tx, ty, dist = heading
+        return self.speed * (tx - self.x) / dist, self.speed * (ty - self.y) / dist
+
+    def step(self, dt: float, robots: list[tuple[float, float]]) -> None:
+        self._elapsed += dt
+        heading = self._heading_to_target(robots)
+        if heading is None:
+            return
+        tx, ty, dist = heading
         move = self.speed * dt
         if move >= dist:
             self.x, self.y = tx, ty
@@ -50,8 +66,8 @@ class MovingObstacle:
             if self.loop and self._target >= len(self.waypoints):
                 self._target = 0
         else:
-            self.x += dx / dist * move
-            self.y += dy / dist * move
+            self.x += (tx - self.x) / dist * move
+            self.y += (ty - self.y) / dist * move
 
 
 @dataclass

@@ -16,7 +16,6 @@ import torch
 from services.inference.policy import NetworkConfig, SACPolicy, policy_blob
 from training.agent import AgentConfig, SACAgent
 from training.augment import random_shift
-from training.demos import expert_action
 from training.evaluate import env_params_for, policy_actor, run_episodes, wilson_interval
 from training.presets import preset
 from training.replay import NStepAccumulator, ReplayBuffer
@@ -311,7 +310,7 @@ def test_visited_states_are_labelled_with_the_expert_action(tmp_path):
     trainer = Trainer(cfg, tmp_path / "run", seed=5)
     trainer._start_envs()
     trainer.label_visited_states()
-    expected = [expert_action(env, trainer.expert, skip_no_path=True) for env in trainer.envs]
+    expected = [trainer.expert.action(env, skip_no_path=True) for env in trainer.envs]
     expected = [a for a in expected if a is not None]
     assert len(trainer.labels) == len(expected) > 0
     stored = trainer.labels.arrays["action"][: len(expected)]

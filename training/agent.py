@@ -76,6 +76,10 @@ class AgentConfig:
     reading the critic's features detached (the paper's DrQ). Measured on the edge-cpu state:
     behaviour cloning that trains the encoder copies the planner through tight turns, but
     during SAC the critic loss reshapes a shared encoder under the cloned actor."""
+    served_ema: float = 0.0
+    """EMA rate, per actor step, of the served copy of the actor's encoder + actor (0: serve
+    the live actor). Between 5-minute checkpoints the live actor's success moved by several
+    points (run v4, 82-98% on 300 episodes); an average of its recent weights is steadier."""
     network: NetworkConfig = field(default_factory=NetworkConfig)
 
 
@@ -131,6 +135,7 @@ class SACAgent:
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.lr, betas=(0.5, 0.999))
         self.updates = 0
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
+        self.served = self._live_copy() if cfg.served_ema > 0 else None
 
     def _actor_parameters(self) -> list[nn.Parameter]:
         own = list(self.actor_encoder.parameters()) if self.cfg.actor_encoder else []
@@ -165,12 +170,25 @@ class SACAgent:
         out = (a if sample else mean).float().cpu().numpy()
         return out[0] if single else out
 
-    def policy_network(self) -> PolicyNetwork:
-        """A copy of encoder + actor, what deployment serves."""
-        net = PolicyNetwork(self.cfg.network)
+    def _live_copy(self) -> PolicyNetwork:
+        net = PolicyNetwork(self.cfg.network).to(self.device)
         net.encoder.load_state_dict(self.actor_encoder.state_dict())
         net.actor.load_state_dict(self.actor.state_dict())
-        return net
+        return net.requires_grad_(False)
+
+    def policy_network(self, live: bool = False) -> PolicyNetwork:
+        """A copy of encoder + actor, what deployment serves: the EMA copy where configured
+        (``live``: the actor as it is now)."""
+        if self.served is None or live:
+            return self._live_copy()
+        return copy.deepcopy(self.served)
+
+    @torch.no_grad()
+    def _update_served(self) -> None:
+        pairs = ((self.served.encoder, self.actor_encoder), (self.served.actor, self.actor))
+        for avg, net in pairs:
+            for pa, p in zip(avg.parameters(), net.parameters(), strict=True):
+                pa.lerp_(p, self.cfg.served_ema)
 
     # -- learning ------------------------------------------------------------------------
     def _aug(self, obs: torch.Tensor, copies: int) -> torch.Tensor:
@@ -268,6 +286,8 @@ class SACAgent:
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.actor_opt.step()
+        if self.served is not None:
+            self._update_served()
         alpha_loss = (self.log_alpha.exp() * (-logp.detach() - self.target_entropy)).mean()
         self.alpha_opt.zero_grad(set_to_none=True)
         alpha_loss.backward()
@@ -303,11 +323,15 @@ class SACAgent:
         # The critic starts from the cloned features too (the same object when shared).
         self.encoder.load_state_dict(self.actor_encoder.state_dict())
         self.encoder_target.load_state_dict(self.encoder.state_dict())
+        if self.served is not None:  # the average starts from the cloned actor
+            self.served = self._live_copy()
         return float(loss.item())
 
     # -- checkpoints ---------------------------------------------------------------------
     def state_dict(self) -> dict:
         own = {"actor_encoder": self.actor_encoder.state_dict()} if self.cfg.actor_encoder else {}
+        if self.served is not None:
+            own["served"] = self.served.state_dict()
         return own | {
             "encoder": self.encoder.state_dict(),
             "actor": self.actor.state_dict(),
@@ -326,6 +350,8 @@ class SACAgent:
         names = ["encoder", "actor", "critic", "encoder_target", "critic_target"]
         for name in names + (["actor_encoder"] if self.cfg.actor_encoder else []):
             getattr(self, name).load_state_dict(state[name])
+        if self.served is not None:
+            self.served.load_state_dict(state["served"])
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])
         for name in ("critic_opt", "actor_opt", "alpha_opt"):

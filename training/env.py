@@ -25,6 +25,7 @@ from training.reward import RewardParams, obstacle_proximity, reward, timeout_st
 
 ObsName = Literal["polar", "cart_rotated", "cart_arrow", "cart_channel", "lidar"]
 OUTCOMES = ("goal", "collision", "timeout", "lost_sight")
+AGENT_ID = "agent"  # the robot's name in the world: pedestrians react to it, its LiDAR skips it
 
 
 class EnvParams(BaseModel):
@@ -103,6 +104,7 @@ class PolarNavEnv(gym.Env):
             self.params.timeout_slack,
         )
         self.trajectory = [(self.robot.x, self.robot.y, self.robot.yaw, 0.0, 0.0)]
+        self._place_robot()
         obs_frame, _ = self._observe()
         self._frames.clear()
         for _ in range(self.params.frame_stack):
@@ -117,6 +119,7 @@ class PolarNavEnv(gym.Env):
         collided = False
         sub = 4
         for s in step(self.robot, v_cmd, w_cmd, p.dt, p.limits, substeps=sub):
+            self._place_robot()  # where the pedestrians see it during this substep
             ep.world.step(p.dt / sub)
             if ep.world.collides(s.x, s.y, s.yaw):
                 collided = True
@@ -126,6 +129,7 @@ class PolarNavEnv(gym.Env):
         self.trajectory.append(
             (self.robot.x, self.robot.y, self.robot.yaw, self.robot.v, self.robot.w)
         )
+        self._place_robot()
         obs_frame, state = self._observe()
         self._frames.append(obs_frame)
         d_new, b_new = self._goal_polar()
@@ -151,13 +155,16 @@ class PolarNavEnv(gym.Env):
         return render_env_frame(self)
 
     # -- internals -----------------------------------------------------------------------
+    def _place_robot(self) -> None:
+        self.episode.world.robots[AGENT_ID] = (self.robot.x, self.robot.y, self.robot.yaw)
+
     def _goal_polar(self) -> tuple[float, float]:
         wx, wy = self.episode.waypoint
         return distance_and_bearing(self.robot.x, self.robot.y, self.robot.yaw, wx, wy)
 
     def scan(self) -> np.ndarray:
         world = self.episode.world
-        occ = world.occupancy()
+        occ = world.occupancy(exclude_robot=AGENT_ID)
         return self.lidar.cast(
             occ,
             world.resolution,

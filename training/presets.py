@@ -10,6 +10,7 @@ from common.polar import StateParams
 from services.inference.policy import NetworkConfig
 from sim.scenarios.training import GeneratorParams
 from training.agent import AgentConfig
+from training.demos import ExpertParams
 from training.env import EnvParams
 
 
@@ -42,6 +43,8 @@ class TrainConfig:
     action (DAgger-style), for the BC terms; 0: only the demonstration episodes."""
     expert_label_capacity: int = 300_000
     """Labelled states kept (memory-mapped, oldest overwritten)."""
+    expert: ExpertParams = field(default_factory=ExpertParams)
+    """What the teacher (demonstrations, labels) knows beyond the plain shortest path."""
     checkpoint_every_s: float = 300.0
     """Seconds between atomic checkpoints."""
     threads: int = 2
@@ -84,6 +87,7 @@ def _edge_cpu() -> TrainConfig:
         # The actor's own encoder: shared, the critic loss reshapes the cloned features
         # under the actor (run v3: tight turns 80% at 27 min, same as with +-2 px).
         actor_encoder=True,
+        served_ema=0.001,  # about 1,000 actor steps (2 minutes of training) averaged
     )
     # The narrow families are where the first shipped run failed: train on more of them
     # (evaluation keeps the generator's default mix).
@@ -104,6 +108,9 @@ def _edge_cpu() -> TrainConfig:
         demo_episodes=400,
         bc_pretrain_updates=3000,
         expert_label_prob=0.5,
+        # Measured on 100 eval moving-obstacle episodes driven by the teacher itself:
+        # collisions 24 plain, 21 passing on the left, 15 with 1 s of the walk predicted.
+        expert=ExpertParams(keep_left=0.25, predict_s=1.0),
     )
 
 
@@ -119,12 +126,14 @@ def _edge_cpu_pure() -> TrainConfig:
             critic_warmup_updates=0,
             actor_encoder=False,
             pad=2,  # its reported run's shift
+            served_ema=0.0,
         ),
         env=EnvParams(state=cfg.env.state),
         n_step=1,
         demo_episodes=0,
         expert_label_prob=0.0,
         bc_pretrain_updates=0,
+        expert=ExpertParams(),
     )
 
 

@@ -15,10 +15,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from services.inference.planners.shortest_path import ShortestPathPlanner
 from services.inference.policy import policy_blob
 from training.agent import SACAgent
-from training.demos import expert_action
+from training.demos import Expert
 from training.env import PolarNavEnv
 from training.presets import TrainConfig
 from training.replay import NStepAccumulator, ReplayBuffer
@@ -72,7 +71,7 @@ class Trainer:
             self.out / "labels" if labelling else None,
             fields=("obs", "action"),
         )
-        self.expert = ShortestPathPlanner(cfg.env.limits)
+        self.expert = Expert(cfg.env.limits, cfg.expert)
         self.rng = np.random.default_rng([self.seed, 7])
         self.episodes = 0
         self.env_steps = 0
@@ -120,6 +119,9 @@ class Trainer:
         }
         atomic_save(state, self.ckpt_path)
         atomic_save(policy_blob(self.agent.policy_network(), self.meta()), self.out / "policy.pt")
+        if self.agent.served is not None:  # the live actor too, to measure what the EMA buys
+            live = policy_blob(self.agent.policy_network(live=True), self.meta())
+            atomic_save(live, self.out / "policy-live.pt")
         self.plot_curve()
         log.info("checkpoint at episode %d, %d updates", self.episodes, self.agent.updates)
 
@@ -230,7 +232,7 @@ class Trainer:
         self._demo_episode: dict[int, list] = {}
         target = self.episodes + min(self.cfg.demo_episodes, self.cfg.episodes)
         while self.episodes < target:
-            actions = np.stack([expert_action(env, self.expert) for env in self.envs])
+            actions = np.stack([self.expert.action(env) for env in self.envs])
             t0 = time.perf_counter()
             self._step_envs(actions, store_demo=True)
             self.wall_s += time.perf_counter() - t0
@@ -244,7 +246,7 @@ class Trainer:
             return
         for i, env in enumerate(self.envs):
             if self.rng.random() < p:
-                action = expert_action(env, self.expert, skip_no_path=True)
+                action = self.expert.action(env, skip_no_path=True)
                 if action is not None:
                     self.labels.add(self.obs[i], action)
 

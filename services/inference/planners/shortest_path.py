@@ -25,6 +25,13 @@ class ShortestPathParams(BaseModel):
     k_heading: float = Field(2.0, gt=0, description="Yaw-rate gain on the heading error, 1/s.")
     k_distance: float = Field(1.0, gt=0, description="Speed gain near the waypoint, 1/s.")
     goal_search_radius: float = Field(0.6, ge=0, description="Nearest free cell search, m.")
+    keep_left: float = Field(
+        0.0,
+        ge=0,
+        description="Extra cost, as a fraction of a free cell's, of the cells right of the "
+        "line from the robot to the waypoint: an obstacle on that line is passed on the left "
+        "unless the right is clearly shorter (0: the plain shortest path).",
+    )
 
 
 class ShortestPathPlanner(LocalPlanner):
@@ -44,6 +51,8 @@ class ShortestPathPlanner(LocalPlanner):
         if not (0 <= sr < rows and 0 <= sc < cols):
             return np.zeros((0, 2))
         costs[sr, sc] = NEUTRAL_COST  # the robot may stand in an inflated cell
+        if self.params.keep_left > 0:
+            costs += self.params.keep_left * NEUTRAL_COST * self._right_of(costmap, x, y, wx, wy)
         goal = self._goal_cell(costmap, costs, wx, wy)
         if goal is None:
             return np.zeros((0, 2))
@@ -52,6 +61,13 @@ class ShortestPathPlanner(LocalPlanner):
             return np.zeros((0, 2))
         px, py = costmap.cell_to_world(cells[:, 0], cells[:, 1])
         return np.stack([px, py], axis=-1)
+
+    @staticmethod
+    def _right_of(costmap: CostmapGrid, x: float, y: float, wx: float, wy: float) -> np.ndarray:
+        """1 for the cells right of the line from (x, y) towards (wx, wy), else 0."""
+        rows, cols = costmap.data.shape
+        cx, cy = costmap.cell_to_world(np.arange(rows)[:, None], np.arange(cols)[None, :])
+        return ((wx - x) * (cy - y) - (wy - y) * (cx - x) < 0).astype(np.float64)
 
     def _goal_cell(self, costmap: CostmapGrid, costs: np.ndarray, wx: float, wy: float):
         rows, cols = costs.shape
