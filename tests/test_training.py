@@ -317,3 +317,45 @@ def test_visited_states_are_labelled_with_the_expert_action(tmp_path):
     np.testing.assert_allclose(stored, np.stack(expected))
     assert (trainer.labels.arrays["obs"][0] == trainer.obs[0]).all()
     assert np.abs(stored).sum() > 0  # the open-room expert drives
+
+
+def test_the_served_policy_is_an_ema_of_the_actor(tmp_path):
+    cfg = AgentConfig(network=TINY_NET, actor_encoder=True, served_ema=0.25)
+    agent = SACAgent(cfg, seed=0)
+    batch = _batch(16)
+    assert _same(_params(agent.policy_network()), _params(agent.policy_network(live=True)))
+    agent.updates = 2  # even: the actor steps
+    before = _params(agent.served)
+    agent.update(batch)
+    live = _params(agent.policy_network(live=True))
+    expected = [b + 0.25 * (p - b) for b, p in zip(before, live, strict=True)]
+    served = _params(agent.policy_network())
+    assert all(torch.allclose(s, e, atol=1e-6) for s, e in zip(served, expected, strict=True))
+    assert not _same(served, live) and not _same(served, before)
+    agent.updates = 3  # odd: a critic-only step leaves the average alone
+    agent.update(batch)
+    assert _same(_params(agent.policy_network()), served)
+    restored = SACAgent(cfg, seed=9)
+    restored.load_state_dict(agent.state_dict())
+    assert _same(_params(restored.policy_network()), served)
+    # Cloning restarts the average at the cloned actor.
+    agent.pretrain_bc(lambda: {"obs": batch["obs"], "action": batch["action"]}, 2)
+    assert _same(_params(agent.policy_network()), _params(agent.policy_network(live=True)))
+
+
+def test_a_checkpoint_writes_the_served_and_the_live_policy(tmp_path):
+    cfg = _tiny_config(2, demo_episodes=0, bc_pretrain_updates=0)
+    cfg = replace(cfg, agent=replace(cfg.agent, served_ema=0.5, critic_warmup_updates=0))
+    trainer = Trainer(cfg, tmp_path / "run", seed=1)
+    batch = _batch(16)
+    batch["obs"] = torch.randint(0, 255, (16, *cfg.agent.network.obs_shape), dtype=torch.uint8)
+    batch["next_obs"] = batch["obs"].flip(0)
+    for _ in range(4):
+        trainer.agent.update(batch)
+    trainer._start_envs()
+    trainer.save_checkpoint()
+    obs = batch["obs"].numpy()
+    served = SACPolicy.load(tmp_path / "run" / "policy.pt", "cpu").act(obs)
+    live = SACPolicy.load(tmp_path / "run" / "policy-live.pt", "cpu").act(obs)
+    np.testing.assert_allclose(live, trainer.agent.act(obs, sample=False), atol=1e-2)
+    assert np.abs(served - live).max() > 1e-3

@@ -6,7 +6,7 @@ behaviour cloning. As a teacher it may be given two things the deployed planner 
 not have (``ExpertParams``): a side to pass obstacles on, so that its labels do not
 split left and right in look-alike states (a Gaussian actor imitating both learns their
 mean: straight on, into the obstacle, or standing still), and the simulator's knowledge
-of where the pedestrians walk, so that it waits for them instead of walking into them.
+of where the pedestrians walk, so that it lets them pass instead of walking into them.
 """
 
 from __future__ import annotations
@@ -14,10 +14,10 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel, Field
 
-from common.costmap import LETHAL, CostmapGrid
+from common.costmap import CostmapGrid
 from services.inference.planners.base import PlannerInput
 from services.inference.planners.shortest_path import ShortestPathParams, ShortestPathPlanner
-from training.env import AGENT_ID, PolarNavEnv
+from training.env import PolarNavEnv
 
 
 class ExpertParams(BaseModel):
@@ -25,10 +25,13 @@ class ExpertParams(BaseModel):
     predict_s: float = Field(
         0.0,
         ge=0,
-        description="Seconds of the moving obstacles' walk (at their current velocity) "
-        "marked lethal in the expert's costmap; 0: it sees them only where they are.",
+        description="Seconds of the moving obstacles' walk (at their current velocity) the "
+        "expert foresees; it waits while its path crosses that walk (0: it does not).",
     )
     predict_step_s: float = Field(0.1, gt=0, description="Time step of that prediction, s.")
+    yield_distance: float = Field(
+        1.5, gt=0, description="Length of its own path checked against the walks, m."
+    )
 
 
 def expert_action(
@@ -52,50 +55,47 @@ class Expert:
         )
 
     def action(self, env: PolarNavEnv, skip_no_path: bool = False) -> np.ndarray | None:
-        swept = self.predicted_costmap(env)
-        if swept is None:
-            return expert_action(env, self.planner, skip_no_path)
-        out = self.planner.plan(_planner_input(env, swept))
-        if out.info.get("status") != "no_path":
-            return np.array([out.v, out.w], np.float32)
-        # No way past the pedestrians' walk: wait for them, where a way exists without it.
-        plain = self.planner.plan(_planner_input(env, env.last_costmap))
-        if skip_no_path and plain.info.get("status") == "no_path":
+        out = self.planner.plan(_planner_input(env, env.last_costmap))
+        if skip_no_path and out.info.get("status") == "no_path":
             return None
-        return np.zeros(2, np.float32)
+        if "path" in out.info and self.must_yield(env, out.info["path"]):
+            return np.zeros(2, np.float32)
+        return np.array([out.v, out.w], np.float32)
 
-    def predicted_costmap(self, env: PolarNavEnv) -> CostmapGrid | None:
-        """The env's costmap with the next ``predict_s`` of every moving obstacle's walk
-        marked lethal (grown by the robot's inscribed radius); None when nothing walks, or
-        when the walk crosses the robot where it stands (then it keeps to the plain path,
-        which takes it off the pedestrian's line, instead of waiting to be hit)."""
-        p = self.params
-        world = env.episode.world
-        if p.predict_s <= 0 or not world.obstacles:
-            return None
-        cm = env.last_costmap
+    def walks(self, env: PolarNavEnv) -> list[tuple[np.ndarray, float]]:
+        """Each moving obstacle's next ``predict_s`` of positions (T, 2) at its current
+        velocity, and the centre distance at which the robot would touch it."""
+        p, world = self.params, env.episode.world
+        if p.predict_s <= 0:
+            return []
         robots = [(x, y) for x, y, _ in world.robots.values()]
-        rx, ry, _ = world.robots.get(AGENT_ID, (env.robot.x, env.robot.y, env.robot.yaw))
-        grow = env.params.costmap.inscribed_radius
-        rows, cols = cm.data.shape
-        cx, cy = cm.cell_to_world(np.arange(rows)[:, None], np.arange(cols)[None, :])
-        swept = np.zeros(cm.data.shape, bool)
-        times = np.arange(p.predict_step_s, p.predict_s + 1e-9, p.predict_step_s)
+        times = np.arange(0.0, p.predict_s + 1e-9, p.predict_step_s)[:, None]
+        out = []
         for ob in world.obstacles:
             vx, vy = ob.velocity(robots)
-            if vx == 0.0 and vy == 0.0:
-                continue
-            reach = ob.radius + grow
-            for t in times:
-                px, py = ob.x + vx * t, ob.y + vy * t
-                swept |= (cx - px) ** 2 + (cy - py) ** 2 <= reach * reach
-        # Where the walk already covers the robot, it may still move off it.
-        swept &= (cx - rx) ** 2 + (cy - ry) ** 2 > (2 * grow) ** 2
-        if not swept.any():
-            return None
-        data = cm.data.copy()
-        data[swept] = LETHAL
-        return CostmapGrid(data, cm.resolution, cm.origin_x, cm.origin_y)
+            if vx or vy:
+                pos = np.array([ob.x, ob.y]) + times * np.array([vx, vy])
+                out.append((pos, ob.radius + env.params.costmap.circumscribed_radius))
+        return out
+
+    def must_yield(self, env: PolarNavEnv, path: np.ndarray) -> bool:
+        """Does the first ``yield_distance`` of ``path`` cross a pedestrian's coming walk?
+        Not when the walk comes over the robot where it stands: waiting there is being
+        hit, driving on takes it off the pedestrian's line."""
+        walks = self.walks(env)
+        if not walks:
+            return False
+        here = np.array([[env.robot.x, env.robot.y]])
+        if any(_closest(here, pos) < reach for pos, reach in walks):
+            return False
+        steps = np.hypot(*np.diff(path, axis=0).T)
+        ahead = path[1:][np.cumsum(steps) <= self.params.yield_distance]
+        return len(ahead) > 0 and any(_closest(ahead, pos) < reach for pos, reach in walks)
+
+
+def _closest(points: np.ndarray, positions: np.ndarray) -> float:
+    d = points[:, None, :] - positions[None, :, :]
+    return float(np.sqrt((d * d).sum(-1)).min())
 
 
 def _planner_input(env: PolarNavEnv, costmap: CostmapGrid) -> PlannerInput:

@@ -108,9 +108,10 @@ def _edge_cpu() -> TrainConfig:
         demo_episodes=400,
         bc_pretrain_updates=3000,
         expert_label_prob=0.5,
-        # Measured on 100 eval moving-obstacle episodes driven by the teacher itself:
-        # collisions 24 plain, 21 passing on the left, 15 with 1 s of the walk predicted.
-        expert=ExpertParams(keep_left=0.25, predict_s=1.0),
+        # The teacher driving 100 eval moving-obstacle episodes itself: 24 collisions as
+        # the plain shortest path, 21 passing on the left, 2 when it also waits while its
+        # next 1.5 m cross a pedestrian's coming 2.5 s (1 s: 12, 2 s: 5; docs/results.md).
+        expert=ExpertParams(keep_left=0.25, predict_s=2.5, yield_distance=1.5),
     )
 
 

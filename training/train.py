@@ -80,6 +80,8 @@ class Trainer:
         self.phase = "init"
         self.progress = progress
         self.metrics: dict[str, float] = {}
+        self._csv_rows = 0
+        self._ups = 0.0
 
     # -- environments -------------------------------------------------------------------
     def _env_seed(self, i: int) -> int:
