@@ -7,7 +7,15 @@ import math
 import numpy as np
 import pytest
 
-from common.costmap import INSCRIBED, LETHAL, UNKNOWN, CostmapParams, LayeredCostmap, inflate
+from common.costmap import (
+    INSCRIBED,
+    LETHAL,
+    UNKNOWN,
+    CostmapGrid,
+    CostmapParams,
+    LayeredCostmap,
+    inflate,
+)
 from common.grid import OCCUPIED, OccupancyGrid
 from common.grid import UNKNOWN as MAP_UNKNOWN
 
@@ -311,3 +319,15 @@ def test_tracked_unknown_with_a_map_merges_as_costmap_2d():
     assert grid.cost_at(1.0, 0.0) == 0
     assert grid.cost_at(3.0, 0.0) == UNKNOWN
     assert grid.cost_at(-3.0, 0.0) == 0
+
+
+def test_cost_at_reads_cells_inside_and_the_outside_value_beyond_every_edge():
+    data = np.arange(12, dtype=np.uint8).reshape(3, 4)
+    grid = CostmapGrid(data, 0.5, -1.0, 2.0)
+    xs, ys = grid.cell_to_world(np.array([0, 2, 1]), np.array([0, 3, 2]))
+    np.testing.assert_array_equal(grid.cost_at(xs, ys), [0, 11, 6])
+    beyond_x = [-1.01, 1.0, -50.0, 50.0, 0.0, 0.0]  # left, right (x = 1.0 is cell 4), far
+    beyond_y = [2.5, 2.5, 2.5, 2.5, 1.99, 3.5]  # and below, above (y = 3.5 is row 3)
+    out = grid.cost_at(np.array(beyond_x), np.array(beyond_y), outside=UNKNOWN)
+    np.testing.assert_array_equal(out, [UNKNOWN] * 6)
+    assert grid.cost_at(np.zeros((2, 3)) - 0.9, np.full((2, 3), 2.1)).shape == (2, 3)
