@@ -3,12 +3,14 @@ pedestrians walk; and the training env's pedestrians, which see the robot."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
 import pytest
 
 from common.costmap import CostmapGrid, CostmapParams, inflate
+from sacplanner.cli import main
 from services.inference.planners.shortest_path import ShortestPathParams, ShortestPathPlanner
 from sim.world import MovingObstacle
 from training.demos import Expert, ExpertParams
@@ -163,3 +165,18 @@ def test_the_teacher_that_foresees_the_walk_lets_a_crossing_pedestrian_pass():
     assert results["plain"][0] == "collision" and results["plain"][2] == 0
     outcome, closest, still = results["foresees"]
     assert outcome == "goal" and closest > 0.6 and still > 0
+
+
+def test_eval_scores_the_teacher_with_its_options(tmp_path):
+    reports = {}
+    for name, extra in (("plain", ["--predict-s", "0"]), ("preset", [])):
+        out = tmp_path / f"{name}.json"
+        args = ["eval", "--planner", "teacher", "--family", "moving_obstacle", "--episodes"]
+        assert main([*args, "12", "--envs", "4", "--seed", "1", "--json", str(out), *extra]) == 0
+        reports[name] = json.loads(out.read_text())
+    for rep in reports.values():
+        assert rep["policy"] == "teacher" and list(rep["per_family"]) == ["moving_obstacle"]
+        assert rep["overall"]["episodes"] == 12
+    # Foreseeing the pedestrians changes what the teacher does in some episode.
+    returns = [[e["return"] for e in r["episodes_detail"]] for r in reports.values()]
+    assert returns[0] != returns[1]

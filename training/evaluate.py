@@ -121,3 +121,15 @@ def planner_actor(planner) -> Callable:
     from training.demos import expert_action
 
     return lambda envs, obs: np.stack([expert_action(e, planner) for e in envs])
+
+
+def teacher_actor(keep_left: float | None = None, predict_s: float | None = None) -> Callable:
+    """The training teacher of the edge-cpu preset, its options overridden where given."""
+    from training.demos import Expert
+    from training.presets import preset
+
+    cfg = preset("edge-cpu")
+    given = {"keep_left": keep_left, "predict_s": predict_s}
+    params = cfg.expert.model_copy(update={k: v for k, v in given.items() if v is not None})
+    expert = Expert(cfg.env.limits, params)
+    return lambda envs, obs: np.stack([expert.action(e) for e in envs])

@@ -14,7 +14,14 @@ def register(sub) -> None:
     p = sub.add_parser("eval", help="evaluate a policy on held-out episodes")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--policy", type=Path, help="policy checkpoint (.pt)")
-    src.add_argument("--planner", choices=["sp", "dwa"], help="evaluate a baseline planner")
+    src.add_argument(
+        "--planner",
+        choices=["sp", "dwa", "teacher"],
+        help="evaluate a baseline planner, or the training teacher (the shortest-path "
+        "planner with the edge-cpu preset's teacher options, or those given below)",
+    )
+    p.add_argument("--keep-left", type=float, default=None, help="teacher: keep_left")
+    p.add_argument("--predict-s", type=float, default=None, help="teacher: predict_s")
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0, help="seed of the eval split")
     p.add_argument("--family", default=None, help="one scenario family only")
@@ -25,13 +32,15 @@ def register(sub) -> None:
 
 
 def _actor(args):
-    from training.evaluate import env_params_for, planner_actor, policy_actor
+    from training.evaluate import env_params_for, planner_actor, policy_actor, teacher_actor
 
     if args.policy is not None:
         from services.inference.policy import SACPolicy
 
         policy = SACPolicy.load(args.policy, args.device)
         return policy_actor(policy), env_params_for(policy.meta), str(args.policy)
+    if args.planner == "teacher":
+        return teacher_actor(args.keep_left, args.predict_s), env_params_for(None), "teacher"
     from services.inference.registry import make_planner
 
     return planner_actor(make_planner(args.planner)), env_params_for(None), args.planner
