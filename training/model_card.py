@@ -67,6 +67,16 @@ def write_model_card(
         f"{agent.get('bc_filtered_weight', 0.0)}; critic-only warm-up "
         f"{agent.get('critic_warmup_updates', 0)} updates"
     )
+    expert = cfg.get("expert", {})
+    teacher = (
+        f"passes on the left (keep_left {expert.get('keep_left', 0.0)}); waits while its next "
+        f"{expert.get('yield_distance', 1.5)} m cross a pedestrian's coming "
+        f"{expert.get('predict_s', 0.0)} s"
+        if expert.get("predict_s", 0.0) > 0 or expert.get("keep_left", 0.0) > 0
+        else "the plain shortest path"
+    )
+    ema = agent.get("served_ema", 0.0)
+    served = f"EMA of the actor's weights, rate {ema} per actor step" if ema else "the live actor"
     state = meta.get("state", {})
     weights = cfg.get("env", {}).get("generator", {}).get("family_weights", {})
     mix = ", ".join(f"{k} {v:g}" for k, v in weights.items())
@@ -100,6 +110,8 @@ def write_model_card(
         ("n-step / lock-step envs", f"{cfg.get('n_step')} / {cfg.get('num_envs')}"),
         ("demonstrations", demos),
         ("expert labels", labels),
+        ("teacher", teacher),
+        ("served weights", served),
         ("training family mix", mix),
         ("temperature floor", agent.get("alpha_min")),
     ]
