@@ -81,18 +81,11 @@ class CostmapGrid:
     def cost_at(self, x, y, outside: int = FREE) -> np.ndarray:
         """Cost at world points; ``outside`` for points beyond the window."""
         row, col = self.world_to_cell(x, y)
-        return read_cells(self.data, row, col, outside)
-
-
-def read_cells(values: np.ndarray, row: np.ndarray, col: np.ndarray, outside) -> np.ndarray:
-    """``values[row, col]``, ``outside`` where the cell is beyond the grid. A border of
-    ``outside`` and clipped indices instead of a mask over the points: 3x faster for the
-    100k footprint points of a DWA call, and the same values."""
-    rows, cols = values.shape
-    padded = np.pad(values, 1, constant_values=outside)
-    row = np.clip(row, -1, rows) + 1
-    col = np.clip(col, -1, cols) + 1
-    return padded[row, col]
+        rows, cols = self.data.shape
+        inside = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
+        out = np.full(np.shape(row), outside, np.uint8)
+        out[inside] = self.data[row[inside], col[inside]]
+        return out
 
 
 _LUT_STEPS = 16  # distance-table entries per cell: costs within 1/16 cell of exact
