@@ -6,8 +6,9 @@ import math
 
 import numpy as np
 import pytest
+from costmaputil import boxes_costmap
 
-from common.costmap import INSCRIBED, LETHAL, CostmapGrid, CostmapParams, inflate
+from common.costmap import INSCRIBED, LETHAL, CostmapGrid
 from common.geometry import rectangle_points, to_world_frame
 from services.inference.planners.base import PlannerInput
 from services.inference.planners.dwa import DWAParams, DWAPlanner
@@ -18,13 +19,7 @@ SIZE = 160  # 8 m window, origin (0, 0): the robot at its centre is at (4, 4)
 
 
 def _costmap(boxes=()) -> CostmapGrid:
-    """Lethal boxes (x0, x1, y0, y1), inflated as the local costmap inflates them."""
-    centres = (np.arange(SIZE) + 0.5) * RES
-    gx, gy = np.meshgrid(centres, centres)
-    lethal = np.zeros((SIZE, SIZE), bool)
-    for x0, x1, y0, y1 in boxes:
-        lethal |= (gx >= x0) & (gx <= x1) & (gy >= y0) & (gy <= y1)
-    return CostmapGrid(inflate(lethal, CostmapParams()), RES, 0.0, 0.0)
+    return boxes_costmap(boxes, SIZE, RES)
 
 
 def _line(a, b, n: int = 100) -> np.ndarray:

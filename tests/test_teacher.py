@@ -8,8 +8,9 @@ import math
 
 import numpy as np
 import pytest
+from costmaputil import boxes_costmap
 
-from common.costmap import CostmapGrid, CostmapParams, inflate
+from common.costmap import CostmapGrid
 from sacplanner.cli import main
 from services.inference.planners.shortest_path import ShortestPathParams, ShortestPathPlanner
 from sim.world import MovingObstacle
@@ -21,12 +22,7 @@ SIZE = 120  # 6 m window, origin (0, 0)
 
 
 def _costmap(boxes=()) -> CostmapGrid:
-    centres = (np.arange(SIZE) + 0.5) * RES
-    gx, gy = np.meshgrid(centres, centres)
-    lethal = np.zeros((SIZE, SIZE), bool)
-    for x0, x1, y0, y1 in boxes:
-        lethal |= (gx >= x0) & (gx <= x1) & (gy >= y0) & (gy <= y1)
-    return CostmapGrid(inflate(lethal, CostmapParams()), RES, 0.0, 0.0)
+    return boxes_costmap(boxes, SIZE, RES)
 
 
 def _path_side(keep_left: float, box) -> float:
