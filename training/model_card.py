@@ -68,13 +68,15 @@ def write_model_card(
         f"{agent.get('critic_warmup_updates', 0)} updates"
     )
     expert = cfg.get("expert", {})
-    teacher = (
-        f"passes on the left (keep_left {expert.get('keep_left', 0.0)}); waits while its next "
-        f"{expert.get('yield_distance', 1.5)} m cross a pedestrian's coming "
-        f"{expert.get('predict_s', 0.0)} s"
-        if expert.get("predict_s", 0.0) > 0 or expert.get("keep_left", 0.0) > 0
-        else "the plain shortest path"
-    )
+    parts = []
+    if expert.get("keep_left", 0.0) > 0:
+        parts.append(f"passes on the left (keep_left {expert['keep_left']})")
+    if expert.get("predict_s", 0.0) > 0:
+        parts.append(
+            f"waits while its next {expert.get('yield_distance', 1.5)} m cross a pedestrian's "
+            f"coming {expert['predict_s']} s"
+        )
+    teacher = "; ".join(parts) or "the plain shortest path"
     ema = agent.get("served_ema", 0.0)
     served = f"EMA of the actor's weights, rate {ema} per actor step" if ema else "the live actor"
     state = meta.get("state", {})

@@ -266,8 +266,6 @@ class Trainer:
 
     def run(self, resume: bool = False) -> dict:
         cfg = self.cfg
-        self._ups = 0.0
-        self._csv_rows = 0
         if not (resume and self.load_checkpoint()):
             if self.csv_path.exists():
                 self.csv_path.unlink()
