@@ -265,6 +265,20 @@ def _same(a: list[torch.Tensor], b: list[torch.Tensor]) -> bool:
     return all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
 
 
+def test_the_bc_weight_decays_linearly_to_its_floor():
+    agent = SACAgent(
+        AgentConfig(network=TINY_NET, bc_weight=2.0, bc_decay_updates=100, bc_floor=0.5), seed=0
+    )
+    seen = []
+    for updates in (0, 25, 50, 75, 100, 1000):
+        agent.updates = updates
+        seen.append(agent.bc_weight())
+    assert seen == pytest.approx([2.0, 1.5, 1.0, 0.5, 0.5, 0.5])
+    assert agent.bc_active()
+    agent.cfg = replace(agent.cfg, bc_floor=0.0)
+    assert agent.bc_weight() == 0.0 and not agent.bc_active()
+
+
 def test_an_own_actor_encoder_learns_from_the_actor_and_bc_not_from_the_critic():
     cfg = AgentConfig(network=TINY_NET, actor_encoder=True, bc_weight=1.0)
     agent = SACAgent(cfg, seed=0)

@@ -63,7 +63,9 @@ class AgentConfig:
     bc_weight: float = 0.0
     """Initial weight of the behaviour-cloning loss on demonstrations."""
     bc_decay_updates: int = 20000
-    """Updates over which the BC weight decays linearly to zero."""
+    """Updates over which the BC weight decays linearly to ``bc_floor``."""
+    bc_floor: float = 0.0
+    """Weight the (unfiltered) BC term keeps after its decay (0: it ends)."""
     critic_warmup_updates: int = 0
     """Updates at the start of SAC in which only the critic learns: it first values the
     (behaviour-cloned) policy it is given, before the actor follows its gradient."""
@@ -238,9 +240,11 @@ class SACAgent:
         return metrics
 
     def bc_weight(self) -> float:
-        if self.cfg.bc_weight <= 0 or self.cfg.bc_decay_updates <= 0:
-            return 0.0
-        return self.cfg.bc_weight * max(0.0, 1.0 - self.updates / self.cfg.bc_decay_updates)
+        c = self.cfg
+        decaying = 0.0
+        if c.bc_weight > 0 and c.bc_decay_updates > 0:
+            decaying = c.bc_weight * max(0.0, 1.0 - self.updates / c.bc_decay_updates)
+        return max(decaying, c.bc_floor)
 
     def bc_active(self) -> bool:
         return self.bc_weight() > 0 or self.cfg.bc_filtered_weight > 0

@@ -60,6 +60,7 @@ def write_model_card(
         f"{cfg.get('demo_episodes')} episodes of the shortest-path planner, BC "
         f"pre-training {cfg.get('bc_pretrain_updates')} updates, BC term weight "
         f"{agent.get('bc_weight')} decaying over {agent.get('bc_decay_updates')} updates"
+        f" to {agent.get('bc_floor', 0.0)}"
     )
     labels = (
         f"{cfg.get('expert_label_prob', 0.0):.0%} of visited states labelled with the "

@@ -82,6 +82,11 @@ def _edge_cpu() -> TrainConfig:
         bf16=None,  # measured: bf16 + channels-last 1.3x fp32 for this DrQ on AVX-512 BF16
         channels_last=None,
         bc_decay_updates=30000,
+        # Run v5 (no floor) stood still in front of boxes and doorways in its timeouts
+        # while its teacher turned away (19 of its 40 failures on 1,000 validation
+        # episodes): the Q-filter drops the teacher where the critic, under the doubled
+        # penalty for turning away, rates standing higher. The unfiltered term stays.
+        bc_floor=1.0,
         bc_filtered_weight=4.0,
         critic_warmup_updates=2000,
         # The actor's own encoder: shared, the critic loss reshapes the cloned features
