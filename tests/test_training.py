@@ -51,6 +51,15 @@ def test_random_shift_moves_content_and_keeps_shape():
     assert torch.equal(random_shift(flat, 4), flat)
 
 
+def test_random_shift_is_a_crop_of_the_replicate_padded_image():
+    img = torch.arange(16 * 2 * 8 * 5, dtype=torch.float32).reshape(16, 2, 8, 5)
+    out = random_shift(img, pad=2, generator=torch.Generator().manual_seed(3))
+    shifts = torch.randint(0, 5, (16, 2), generator=torch.Generator().manual_seed(3))
+    padded = torch.nn.functional.pad(img, (2, 2, 2, 2), mode="replicate")
+    for i, (dy, dx) in enumerate(shifts.tolist()):
+        assert torch.equal(out[i], padded[i, :, dy : dy + 8, dx : dx + 5])
+
+
 def test_target_update_follows_ema():
     agent = SACAgent(AgentConfig(network=TINY_NET, tau=0.01))
     with torch.no_grad():
