@@ -47,6 +47,8 @@ def env_params_for(meta: dict | None, split: str = "eval") -> EnvParams:
         params = params.model_copy(update={"state": StateParams(**meta["state"])})
     if meta and meta.get("obs"):
         params = params.model_copy(update={"obs": meta["obs"]})
+    if meta and meta.get("frame_stack"):
+        params = params.model_copy(update={"frame_stack": int(meta["frame_stack"])})
     return params
 
 

@@ -64,8 +64,13 @@ def _edge_cpu() -> TrainConfig:
     # planner (DAgger, 40 tight-turn/doorway episodes) went from 6/40 and 24/40 successes
     # at 32 rows, gamma 1, to 19/40 and 39/40 (docs/results.md).
     state = StateParams(n_angle=64, n_range=32, cost_gamma=10.0)
+    # Two states 0.2 s apart: one shows where a pedestrian is, two which way it walks. The
+    # teacher waits for crossing pedestrians because it is told their velocities; with one
+    # state the agent could not tell a walking pedestrian from a standing one (run v5:
+    # 13 of its 40 failures on 1,000 validation episodes were hit by one).
+    frames = 2
     net = NetworkConfig(
-        obs_shape=(2, 64, 32), conv_strides=(2, 2, 1, 1), hidden_dim=256, mlp_layers=3
+        obs_shape=(2 * frames, 64, 32), conv_strides=(2, 2, 1, 1), hidden_dim=256, mlp_layers=3
     )
     agent = AgentConfig(
         algo="drq",
@@ -82,11 +87,6 @@ def _edge_cpu() -> TrainConfig:
         bf16=None,  # measured: bf16 + channels-last 1.3x fp32 for this DrQ on AVX-512 BF16
         channels_last=None,
         bc_decay_updates=30000,
-        # Run v5 (no floor) stood still in front of boxes and doorways in its timeouts
-        # while its teacher turned away (19 of its 40 failures on 1,000 validation
-        # episodes): the Q-filter drops the teacher where the critic, under the doubled
-        # penalty for turning away, rates standing higher. The unfiltered term stays.
-        bc_floor=1.0,
         bc_filtered_weight=4.0,
         critic_warmup_updates=2000,
         # The actor's own encoder: shared, the critic loss reshapes the cloned features
@@ -103,7 +103,9 @@ def _edge_cpu() -> TrainConfig:
         "obstacle_in_way": 0.15,
         "moving_obstacle": 0.2,
     }
-    env = EnvParams(state=state, generator=GeneratorParams(family_weights=weights))
+    env = EnvParams(
+        state=state, frame_stack=frames, generator=GeneratorParams(family_weights=weights)
+    )
     return TrainConfig(
         agent=agent,
         env=env,
@@ -126,6 +128,7 @@ def _edge_cpu_pure() -> TrainConfig:
         cfg,
         agent=replace(
             cfg.agent,
+            network=replace(cfg.agent.network, obs_shape=(2, 64, 32)),
             alpha_min=0.0,
             bc_weight=0.0,
             bc_filtered_weight=0.0,
@@ -134,7 +137,7 @@ def _edge_cpu_pure() -> TrainConfig:
             pad=2,  # its reported run's shift
             served_ema=0.0,
         ),
-        env=EnvParams(state=cfg.env.state),
+        env=EnvParams(state=cfg.env.state),  # one state, as the paper's DrQ
         n_step=1,
         demo_episodes=0,
         expert_label_prob=0.0,

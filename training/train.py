@@ -153,6 +153,7 @@ class Trainer:
             "algo": self.cfg.agent.algo,
             "obs": self.cfg.env.obs,
             "state": self.cfg.env.state.model_dump(),
+            "frame_stack": self.cfg.env.frame_stack,
             "config": _jsonable(asdict(self.cfg)),
         }
 
