@@ -273,6 +273,54 @@ def test_sac_plans_every_robot_of_a_batch_in_one_forward_pass(tmp_path):
     assert all(-0.3 <= c.v <= 0.5 and -1.2 <= c.w <= 1.2 for c in commands)  # the action scale
 
 
+def test_sac_on_stacked_states_sees_each_robots_own_previous_state(tmp_path):
+    import torch
+
+    from services.inference.policy import NetworkConfig, PolicyNetwork, policy_blob
+
+    torch.manual_seed(0)
+    path = tmp_path / "policy.pt"
+    net = PolicyNetwork(NetworkConfig(obs_shape=(4, 32, 32)))
+    torch.save(policy_blob(net, meta={"frame_stack": 2, "config": {"env": {"dt": 0.2}}}), path)
+    planner = make_planner("sac", policy_path=path)
+    stage = InferenceStage({"sac": planner}, "sac")
+
+    def tick(robot_id: str, seq: int, stamp: float, col: int):
+        data = np.zeros((160, 160), np.uint8)
+        data[80:90, col : col + 10] = LETHAL  # an obstacle ahead, nearer at a larger col
+        costmap = _costmap_msg(robot_id, seq).model_copy(update={"stamp": stamp, "data": data})
+        pair = (costmap, _waypoint_msg(costmap))
+        return pair, planner.state(planner_input(*pair)).image
+
+    (p1, s1), (p2, s2), (q1, t1) = (
+        tick("r1", 1, 9.0, 110),
+        tick("r1", 2, 9.2, 100),
+        tick("r2", 1, 9.2, 120),
+    )
+    assert not np.array_equal(s1, s2)
+    stage.plan(*p1)
+    second, other = stage.plan_batch([p2, q1])
+    expected = planner.policy.act(np.stack([np.concatenate([s1, s2]), np.concatenate([t1, t1])]))
+    assert (second.v, second.w) == pytest.approx(tuple(expected[0]), abs=1e-5)
+    assert (other.v, other.w) == pytest.approx(tuple(expected[1]), abs=1e-5)
+    stage.forget("r1")  # gone and back: its old state is not stacked again
+    again = stage.plan(*tick("r1", 3, 9.4, 100)[0])
+    alone = planner.policy.act(np.concatenate([s2, s2]))
+    assert (again.v, again.w) == pytest.approx(tuple(alone), abs=1e-5)
+
+
+def test_a_policy_whose_input_is_not_the_stacked_state_is_refused(tmp_path):
+    import torch
+
+    from services.inference.policy import NetworkConfig, PolicyNetwork, policy_blob
+
+    path = tmp_path / "policy.pt"
+    net = PolicyNetwork(NetworkConfig(obs_shape=(4, 32, 32)))
+    torch.save(policy_blob(net, meta={"frame_stack": 3}), path)
+    with pytest.raises(ValueError, match=r"policy expects \(4, 32, 32\), state is 3 x"):
+        make_planner("sac", policy_path=path)
+
+
 # --- the stages composed in-process, as the simulator does ---
 
 

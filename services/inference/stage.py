@@ -43,6 +43,8 @@ def planner_input(costmap: Costmap, waypoint: Waypoint) -> PlannerInput:
         waypoint=(waypoint.x, waypoint.y),
         path=waypoint.path,
         goal=(waypoint.goal_x, waypoint.goal_y),
+        robot_id=costmap.robot_id,
+        stamp=costmap.stamp,
     )
 
 
@@ -81,8 +83,11 @@ class InferenceStage:
         return self._choice.get(robot_id, self.default)
 
     def forget(self, robot_id: str) -> None:
-        """Drop a robot's planner choice (robot gone); it gets the default if it returns."""
+        """Drop a robot's planner choice and history (robot gone); it gets the default if it
+        returns."""
         self._choice.pop(robot_id, None)
+        for planner in self.planners.values():
+            planner.forget(robot_id)
 
     def plan(self, costmap: Costmap, waypoint: Waypoint) -> VelocityCommand:
         return self.plan_batch([(costmap, waypoint)])[0]

@@ -23,6 +23,9 @@ class PlannerInput:
     waypoint: tuple[float, float]
     path: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
     goal: tuple[float, float] | None = None
+    robot_id: str = ""
+    stamp: float | None = None
+    """Robot-clock time of the scan behind ``costmap`` (None: unknown)."""
 
 
 @dataclass
@@ -46,3 +49,6 @@ class LocalPlanner(ABC):
 
     def reset(self) -> None:  # noqa: B027 - optional hook, most planners are stateless
         """Forget per-robot history (new goal)."""
+
+    def forget(self, robot_id: str) -> None:  # noqa: B027 - optional hook, as reset
+        """Forget one robot's history (the robot is gone)."""

@@ -7,10 +7,12 @@ from pathlib import Path
 import numpy as np
 
 from common.polar import StateBuilder, StateParams
+from services.inference.frames import FrameHistory
 from services.inference.planners.base import LocalPlanner, PlannerInput, PlannerOutput
 from services.inference.policy import SACPolicy
 
 DEFAULT_POLICY = Path(__file__).resolve().parents[3] / "models" / "sacplanner-drq.pt"
+TRAINING_PERIOD = 0.2  # s between stacked states where a checkpoint does not say (paper)
 
 
 class SACPlanner(LocalPlanner):
@@ -25,8 +27,14 @@ class SACPlanner(LocalPlanner):
         self.policy = policy
         state = policy.meta.get("state", {})
         self.states = StateBuilder(StateParams(**state) if state else StateParams())
-        if self.states.shape != policy.obs_shape:
-            raise ValueError(f"policy expects {policy.obs_shape}, state is {self.states.shape}")
+        frames = int(policy.meta.get("frame_stack", 1))
+        period = float(policy.meta.get("config", {}).get("env", {}).get("dt", TRAINING_PERIOD))
+        self.history = FrameHistory(frames, period)
+        c, h, w = self.states.shape
+        if (c * frames, h, w) != policy.obs_shape:
+            raise ValueError(
+                f"policy expects {policy.obs_shape}, state is {frames} x {self.states.shape}"
+            )
 
     def state(self, inp: PlannerInput):
         return self.states.build(inp.costmap, inp.x, inp.y, inp.yaw, *inp.waypoint)
@@ -39,8 +47,18 @@ class SACPlanner(LocalPlanner):
         if not inputs:
             return []
         states = [self.state(i) for i in inputs]
-        actions = self.policy.act(np.stack([s.image for s in states]))
+        stacked = [
+            self.history.stack(i.robot_id, i.stamp, s.image)
+            for i, s in zip(inputs, states, strict=True)
+        ]
+        actions = self.policy.act(np.stack(stacked))
         return [
             PlannerOutput(float(a[0]), float(a[1]), lost_sight=s.lost_sight)
             for a, s in zip(actions, states, strict=True)
         ]
+
+    def reset(self) -> None:
+        self.history.clear()
+
+    def forget(self, robot_id: str) -> None:
+        self.history.forget(robot_id)

@@ -1,0 +1,72 @@
+"""Per-robot state history for policies trained on stacked states."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.inference.frames import FrameHistory
+
+
+def _img(value: int) -> np.ndarray:
+    return np.full((2, 3, 4), value, np.uint8)
+
+
+def _values(stacked: np.ndarray) -> list[int]:
+    return [int(stacked[c, 0, 0]) for c in range(0, stacked.shape[0], 2)]
+
+
+def test_the_first_tick_repeats_the_state_then_the_previous_one_comes_first():
+    h = FrameHistory(2, 0.2)
+    assert _values(h.stack("r1", 10.0, _img(1))) == [1, 1]
+    assert _values(h.stack("r1", 10.2, _img(2))) == [1, 2]
+    assert _values(h.stack("r1", 10.4, _img(3))) == [2, 3]
+
+
+def test_states_are_picked_by_age_not_by_count():
+    h = FrameHistory(3, 0.2)
+    for k in range(6):  # 10 Hz: every other state is 0.2 s older
+        out = h.stack("r1", 5.0 + 0.1 * k, _img(k))
+    assert _values(out) == [1, 3, 5]
+
+
+def test_a_gap_in_the_stream_is_not_bridged_with_an_old_state():
+    h = FrameHistory(2, 0.2)
+    h.stack("r1", 10.0, _img(1))
+    assert _values(h.stack("r1", 11.0, _img(2))) == [2, 2]  # 1 s later: repeat, as at a reset
+    assert _values(h.stack("r1", 11.2, _img(3))) == [2, 3]
+
+
+def test_robots_keep_their_own_histories_and_a_forgotten_one_starts_again():
+    h = FrameHistory(2, 0.2)
+    h.stack("r1", 10.0, _img(1))
+    h.stack("r2", 10.0, _img(7))
+    assert _values(h.stack("r1", 10.2, _img(2))) == [1, 2]
+    assert _values(h.stack("r2", 10.2, _img(8))) == [7, 8]
+    h.forget("r1")
+    assert _values(h.stack("r1", 10.4, _img(3))) == [3, 3]
+    assert _values(h.stack("r2", 10.4, _img(9))) == [8, 9]
+
+
+def test_a_clock_that_goes_back_clears_the_history_and_a_replanned_scan_is_kept_once():
+    h = FrameHistory(2, 0.2)
+    h.stack("r1", 10.0, _img(1))
+    h.stack("r1", 10.2, _img(2))
+    assert _values(h.stack("r1", 10.2, _img(4))) == [1, 4]  # the same scan again
+    assert _values(h.stack("r1", 3.0, _img(5))) == [5, 5]  # the robot restarted
+
+
+def test_without_a_stamp_or_with_one_frame_nothing_is_remembered():
+    h = FrameHistory(2, 0.2)
+    assert _values(h.stack("r1", None, _img(1))) == [1, 1]
+    assert _values(h.stack("r1", None, _img(2))) == [2, 2]
+    single = FrameHistory(1, 0.2)
+    assert single.stack("r1", 1.0, _img(3)) is not None
+    assert single.stack("r1", 1.2, _img(4)).shape == (2, 3, 4)
+
+
+def test_bad_settings_are_refused():
+    with pytest.raises(ValueError, match="frames >= 1"):
+        FrameHistory(0, 0.2)
+    with pytest.raises(ValueError, match="period > 0"):
+        FrameHistory(2, 0.0)
