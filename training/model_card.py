@@ -96,7 +96,8 @@ def write_model_card(
             "state",
             f"polar {net.get('obs_shape')} (channels, angle rows, range columns), "
             f"{state.get('max_range', 4.0)} m, inflated costs at gamma "
-            f"{state.get('cost_gamma', 1.0)}",
+            f"{state.get('cost_gamma', 1.0)}"
+            + _stacking(meta.get("frame_stack", 1), cfg.get("env", {}).get("dt", 0.2)),
         ),
         ("network", f"{conv}, {mlp}"),
         (
@@ -137,3 +138,9 @@ def write_model_card(
         ]
     )
     out_md.write_text(text + "\n")
+
+
+def _stacking(frames: int, period: float) -> str:
+    if frames <= 1:
+        return "; one state per step, as the paper"
+    return f"; {frames} consecutive states {period} s apart stacked on the channels"
