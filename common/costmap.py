@@ -81,11 +81,16 @@ class CostmapGrid:
     def cost_at(self, x, y, outside: int = FREE) -> np.ndarray:
         """Cost at world points; ``outside`` for points beyond the window."""
         row, col = self.world_to_cell(x, y)
-        rows, cols = self.data.shape
-        inside = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
-        out = np.full(np.shape(row), outside, np.uint8)
-        out[inside] = self.data[row[inside], col[inside]]
-        return out
+        return read_cells(self.data, row, col, outside)
+
+
+def read_cells(values: np.ndarray, row: np.ndarray, col: np.ndarray, outside) -> np.ndarray:
+    """``values[row, col]``, ``outside`` where the cell is beyond the grid."""
+    rows, cols = values.shape
+    inside = (row >= 0) & (row < rows) & (col >= 0) & (col < cols)
+    out = np.full(np.shape(row), outside, values.dtype)
+    out[inside] = values[row[inside], col[inside]]
+    return out
 
 
 _LUT_STEPS = 16  # distance-table entries per cell: costs within 1/16 cell of exact

@@ -13,6 +13,7 @@ from collections.abc import Callable
 import numpy as np
 
 from common.polar import StateParams
+from services.inference.policy import stacking
 from training.env import OUTCOMES, EnvParams, PolarNavEnv
 
 Z95 = 1.959963984540054
@@ -47,8 +48,8 @@ def env_params_for(meta: dict | None, split: str = "eval") -> EnvParams:
         params = params.model_copy(update={"state": StateParams(**meta["state"])})
     if meta and meta.get("obs"):
         params = params.model_copy(update={"obs": meta["obs"]})
-    if meta and meta.get("frame_stack"):
-        params = params.model_copy(update={"frame_stack": int(meta["frame_stack"])})
+    if meta:
+        params = params.model_copy(update={"frame_stack": stacking(meta)[0]})
     return params
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import torch
 
-from services.inference.policy import SACPolicy
+from services.inference.policy import SACPolicy, stacking
 
 FAMILY_ORDER = ("open", "doorway", "tight_turn", "obstacle_in_way", "moving_obstacle")
 
@@ -96,8 +96,7 @@ def write_model_card(
             "state",
             f"polar {net.get('obs_shape')} (channels, angle rows, range columns), "
             f"{state.get('max_range', 4.0)} m, inflated costs at gamma "
-            f"{state.get('cost_gamma', 1.0)}"
-            + _stacking(meta.get("frame_stack", 1), cfg.get("env", {}).get("dt", 0.2)),
+            f"{state.get('cost_gamma', 1.0)}" + _stacking(*stacking(meta)),
         ),
         ("network", f"{conv}, {mlp}"),
         (

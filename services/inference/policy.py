@@ -164,6 +164,15 @@ class SACPolicy:
         return a[0] if single else a
 
 
+TRAINING_PERIOD = 0.2  # s between stacked states where a checkpoint does not say (paper)
+
+
+def stacking(meta: dict) -> tuple[int, float]:
+    """(states stacked on the channels, seconds between them) of a checkpoint's meta."""
+    period = meta.get("config", {}).get("env", {}).get("dt", TRAINING_PERIOD)
+    return int(meta.get("frame_stack", 1)), float(period)
+
+
 def policy_blob(network: PolicyNetwork, meta: dict) -> dict:
     """The dictionary a deployment checkpoint holds."""
     return {"policy": network.state_dict(), "network_config": asdict(network.cfg), "meta": meta}

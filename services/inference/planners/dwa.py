@@ -37,7 +37,7 @@ import numpy as np
 from pydantic import BaseModel, Field
 from skimage.graph import MCP
 
-from common.costmap import INSCRIBED, LETHAL, UNKNOWN, CostmapGrid
+from common.costmap import INSCRIBED, LETHAL, UNKNOWN, CostmapGrid, read_cells
 from common.geometry import rectangle_points
 from services.inference.planners.base import LocalPlanner, PlannerInput, PlannerOutput
 from sim.kinematics import DriveLimits
@@ -286,10 +286,7 @@ def _inside(grid: CostmapGrid, x, y) -> np.ndarray:
 def _sample(values: np.ndarray, grid: CostmapGrid, x, y) -> np.ndarray:
     """``values`` (a grid-shaped float array) at world points; inf outside the window."""
     row, col = grid.world_to_cell(x, y)
-    inside = _inside(grid, x, y)
-    out = np.full(np.shape(row), np.inf)
-    out[inside] = values[row[inside], col[inside]]
-    return out
+    return read_cells(values, row, col, np.inf)
 
 
 def _capped(dist: np.ndarray, grid: CostmapGrid) -> np.ndarray:

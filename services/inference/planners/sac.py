@@ -9,10 +9,9 @@ import numpy as np
 from common.polar import StateBuilder, StateParams
 from services.inference.frames import FrameHistory
 from services.inference.planners.base import LocalPlanner, PlannerInput, PlannerOutput
-from services.inference.policy import SACPolicy
+from services.inference.policy import SACPolicy, stacking
 
 DEFAULT_POLICY = Path(__file__).resolve().parents[3] / "models" / "sacplanner-drq.pt"
-TRAINING_PERIOD = 0.2  # s between stacked states where a checkpoint does not say (paper)
 
 
 class SACPlanner(LocalPlanner):
@@ -27,8 +26,7 @@ class SACPlanner(LocalPlanner):
         self.policy = policy
         state = policy.meta.get("state", {})
         self.states = StateBuilder(StateParams(**state) if state else StateParams())
-        frames = int(policy.meta.get("frame_stack", 1))
-        period = float(policy.meta.get("config", {}).get("env", {}).get("dt", TRAINING_PERIOD))
+        frames, period = stacking(policy.meta)
         self.history = FrameHistory(frames, period)
         c, h, w = self.states.shape
         if (c * frames, h, w) != policy.obs_shape:
