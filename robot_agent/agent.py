@@ -72,6 +72,12 @@ class ShieldSettings(BaseModel):
     horizon_s: float = Field(1.0, gt=0, description="Minimum time to collision kept, s.")
     slow_margin: float = Field(0.05, ge=0, description="Footprint margin for slowing down, m.")
     stop_margin: float = Field(0.02, ge=0, description="Footprint margin for stopping, m.")
+    creep_ratio: float = Field(
+        0.25,
+        ge=0,
+        le=1,
+        description="Least fraction of a command kept while it nears the slow zone only.",
+    )
 
 
 class AgentSettings(SacpSettings):
@@ -191,6 +197,7 @@ class RobotAgent:
                 s.shield.horizon_s,
                 s.shield.slow_margin,
                 s.shield.stop_margin,
+                s.shield.creep_ratio,
             )
             if s.shield.enabled
             else None

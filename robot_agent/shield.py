@@ -7,6 +7,15 @@ collision_monitor "approach" behaviour, it forward-simulates the commanded
 ``horizon_s``; when even braking would be too late it stops, still letting the
 robot turn on the spot (checked the same way) or back away from what is ahead.
 
+Two zones around the footprint. Approaching the outer, slow zone is slowed to
+keep ``horizon_s`` but never below ``creep_ratio`` of the command, so a planner
+that passes close by (a doorway, a wall's end) still gets through, slowly. The
+inner, stop zone is a hard limit: it is approached no faster than the horizon
+allows and not at all once braking would be too late. An earlier version stopped
+whenever a point already inside the slow zone came any nearer, which deadlocked a
+robot rounding C1's divider 4 cm from its tip: the policy kept asking to round
+it, the shield kept refusing, and nothing else moved the robot.
+
 Defaults (Jackal-sized robot, 0.5 m/s, 1.5 m/s^2 braking):
 
 - ``horizon_s = 1.0``: at 0.5 m/s it looks 0.5 m ahead, six times the 0.083 m
@@ -18,6 +27,7 @@ Defaults (Jackal-sized robot, 0.5 m/s, 1.5 m/s^2 braking):
 - ``slow_margin = 0.05 m`` (one costmap cell) around the footprint for the
   slow-down: through a 0.85 m doorway a centred robot keeps 0.26 m each side.
 - ``stop_margin = 0.02 m``: about a 2D LiDAR's range accuracy.
+- ``creep_ratio = 0.25``: 0.125 m/s at full speed, a 0.01 m braking distance.
 """
 
 from __future__ import annotations
@@ -67,17 +77,19 @@ class SafetyShield:
         horizon_s: float = 1.0,
         slow_margin: float = 0.05,
         stop_margin: float = 0.02,
+        creep_ratio: float = 0.25,
     ) -> None:
-        if horizon_s <= 0 or not 0 <= stop_margin <= slow_margin:
+        if horizon_s <= 0 or not 0 <= stop_margin <= slow_margin or not 0 <= creep_ratio <= 1:
             raise ValueError(
-                f"need horizon_s > 0 and 0 <= stop_margin <= slow_margin, got {horizon_s}, "
-                f"{stop_margin}, {slow_margin}"
+                "need horizon_s > 0, 0 <= stop_margin <= slow_margin and 0 <= creep_ratio <= 1, "
+                f"got {horizon_s}, {stop_margin}, {slow_margin}, {creep_ratio}"
             )
         self.footprint = footprint or Footprint()
         self.limits = limits or DriveLimits()
         self.horizon_s = horizon_s
         self.slow_margin = slow_margin
         self.stop_margin = stop_margin
+        self.creep_ratio = creep_ratio
         self._half = np.array([self.footprint.length / 2, self.footprint.width / 2])
         self._points: np.ndarray | None = None
         self._scan_pose: Pose | None = None
@@ -110,13 +122,15 @@ class SafetyShield:
         if t_slow is None:
             return v, w, "clear"
         t_stop = _first_contact(times, depth, depth0, self.stop_margin)
-        if t_slow == 0.0 or (t_stop is not None and t_stop <= self._braking_time(v, w)):
+        if t_stop is not None and t_stop <= self._braking_time(v, w):
             # Driving on is out; turning on the spot may still be fine (checked the same way).
             w_turn = self._decide(points, 0.0, w)[1] if v != 0.0 and w != 0.0 else 0.0
             return 0.0, w_turn, "shield_stop"
-        # Scaling v and w together keeps the predicted path, so the contact stays where it
-        # was predicted and the time to reach it becomes exactly the horizon.
-        scale = t_slow / self.horizon_s
+        # Scaling v and w together keeps the predicted path, so a contact stays where it
+        # was predicted and the time to reach it becomes the horizon (or more).
+        scale = max(t_slow / self.horizon_s, self.creep_ratio)
+        if t_stop is not None:
+            scale = min(scale, t_stop / self.horizon_s)
         return v * scale, w * scale, "shield_slow"
 
     def _current_points(self, pose: Pose | None) -> np.ndarray:

@@ -43,6 +43,14 @@ def wall_ranges(x_wall: float) -> np.ndarray:
     return np.where((r > 0) & (r <= PARAMS.range_max), r, np.inf)
 
 
+def wall_end_ranges(y_side: float, x_end: float) -> np.ndarray:
+    """Ranges to the wall y = y_side (robot frame) that ends at x = x_end, as a divider's tip."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = y_side / np.sin(ANGLES)
+    x = r * np.cos(ANGLES)
+    return np.where((r > 0) & (x <= x_end) & (x >= -0.5), r, np.nan)
+
+
 def shield_seeing(ranges: np.ndarray, **scan_fields) -> SafetyShield:
     shield = SafetyShield(FOOTPRINT, LIMITS, horizon_s=1.0, slow_margin=0.05, stop_margin=0.02)
     shield.set_scan(scan(ranges, **scan_fields))
@@ -89,6 +97,27 @@ def test_rotation_in_place_is_allowed_when_the_turning_footprint_stays_clear():
     blocked_turn = shield_seeing(wall_ranges(0.27))
     assert blocked_turn.filter(0.5, 1.0) == (0.0, 0.0, "shield_stop")
     assert blocked_turn.filter(0.0, 1.0) == (0.0, 0.0, "shield_stop")
+
+
+def test_rounding_a_wall_end_inside_the_slow_zone_creeps_on_instead_of_stopping():
+    # The tip 3.5 cm beside the left side (slow zone 5 cm, stop zone 2 cm): turning left
+    # round it brings it a few mm nearer. Stopping here deadlocked C1 (the planner keeps
+    # asking to round the tip); creeping keeps the stop zone clear.
+    v, w, state = shield_seeing(wall_end_ranges(0.165 + 0.035, 0.09)).filter(0.4, 0.4)
+    assert state == "shield_slow"
+    assert (v, w) == pytest.approx((0.1, 0.1))  # creep_ratio 0.25
+    # 1.5 cm from the side, inside the stop zone, the same turn is refused.
+    inside_stop = shield_seeing(wall_end_ranges(0.165 + 0.015, 0.09))
+    assert inside_stop.filter(0.4, 0.4) == (0.0, 0.0, "shield_stop")
+
+
+def test_creeping_never_reaches_the_stop_zone_sooner_than_the_horizon():
+    # The wall 4.5 cm ahead of the front: inside the slow zone, 2.5 cm from the stop zone.
+    front = FOOTPRINT.length / 2
+    v, w, state = shield_seeing(wall_ranges(front + 0.045)).filter(0.1, 0.0)
+    assert state == "shield_slow"
+    assert 0.0 < v < 0.25 * 0.1  # slower than creeping: the stop zone is nearer than that
+    assert v * 1.0 <= 0.025 + 1e-9  # one horizon at this speed stays out of the stop zone
 
 
 def test_nan_and_inf_are_no_obstacles_but_do_not_hide_real_returns():
