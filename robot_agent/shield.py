@@ -3,18 +3,21 @@
 It does not plan; the edge does. It catches what the edge cannot know in time
 (a scan newer than the one a command answers) or gets wrong. Like Nav2's
 collision_monitor "approach" behaviour, it forward-simulates the commanded
-(v, w) arc and limits speed so the time to collision stays at least
-``horizon_s``; when even braking would be too late it stops, still letting the
-robot turn on the spot (checked the same way) or back away from what is ahead.
+(v, w) arc (a reverse one backwards) against two zones around the footprint:
 
-Two zones around the footprint. Approaching the outer, slow zone is slowed to
-keep ``horizon_s`` but never below ``creep_ratio`` of the command, so a planner
-that passes close by (a doorway, a wall's end) still gets through, slowly. The
-inner, stop zone is a hard limit: it is approached no faster than the horizon
-allows and not at all once braking would be too late. An earlier version stopped
-whenever a point already inside the slow zone came any nearer, which deadlocked a
-robot rounding C1's divider 4 cm from its tip: the policy kept asking to round
-it, the shield kept refusing, and nothing else moved the robot.
+- the outer, slow zone: a command that would enter it within ``horizon_s`` is
+  slowed to keep that time, but not below ``creep_ratio`` of itself, so a
+  planner passing close by (a doorway, a wall's end) still gets through, slowly;
+- the inner, stop zone: a hard limit, approached no faster than the horizon
+  allows. A command that would reach it sooner than it can brake is refused and
+  replaced by the nearest safe one, as a safety filter projects an action onto
+  the safe set: its own path at creep speed, else creeping at the safe turn rate
+  nearest its own, else a stop.
+
+Why not simply stop: the first version stopped whenever a point inside the slow
+zone came any nearer or braking was too late. A policy rounding C1's divider a
+few cm from its tip kept asking to round it, the shield kept refusing, and the
+robot stood there until the run timed out (5 of 10 runs with one policy).
 
 Defaults (Jackal-sized robot, 0.5 m/s, 1.5 m/s^2 braking):
 
@@ -50,6 +53,7 @@ MAX_ARC_SAMPLES = 200
 # A point counts as hit only if it gets deeper into the footprint than it started,
 # by more than this: stops a point sitting on the margin from blocking every motion.
 DEPTH_TOLERANCE = 1e-3
+STEER_STEP = 0.2  # rad/s between the turn rates a refused command may creep on instead
 
 
 def scan_points(scan: LaserScan) -> np.ndarray:
@@ -90,6 +94,9 @@ class SafetyShield:
         self.slow_margin = slow_margin
         self.stop_margin = stop_margin
         self.creep_ratio = creep_ratio
+        # Turn rates a refused command may be creeping on instead of its own.
+        w_max = self.limits.w_max
+        self._turn_rates = np.linspace(-w_max, w_max, 2 * math.ceil(w_max / STEER_STEP) + 1)
         self._half = np.array([self.footprint.length / 2, self.footprint.width / 2])
         self._points: np.ndarray | None = None
         self._scan_pose: Pose | None = None
@@ -104,6 +111,9 @@ class SafetyShield:
     ) -> tuple[float, float, ShieldState]:
         """The command to apply instead of (v, w), and the shield's state.
 
+        "shield_slow": slowed, or refused and replaced by a creeping one (its own path
+        or the nearest safe turn rate); "shield_stop": no safe motion near the command.
+
         `pose` is the odometry now; with a pose given to `set_scan` too, the scan
         points are moved into the current robot frame (the robot drives on
         between 5 Hz scans). Without any scan yet the shield is blind: it stops.
@@ -116,22 +126,40 @@ class SafetyShield:
             return 0.0, 0.0, "shield_stop"
         return self._decide(self._current_points(pose), v, w)
 
-    def _decide(self, points: np.ndarray, v: float, w: float) -> tuple[float, float, ShieldState]:
+    def _decide(
+        self, points: np.ndarray, v: float, w: float, fallback: bool = True
+    ) -> tuple[float, float, ShieldState]:
         times, depth, depth0 = self._arc_depths(points, v, w)
         t_slow = _first_contact(times, depth, depth0, self.slow_margin)
         if t_slow is None:
             return v, w, "clear"
         t_stop = _first_contact(times, depth, depth0, self.stop_margin)
         if t_stop is not None and t_stop <= self._braking_time(v, w):
-            # Driving on is out; turning on the spot may still be fine (checked the same way).
-            w_turn = self._decide(points, 0.0, w)[1] if v != 0.0 and w != 0.0 else 0.0
-            return 0.0, w_turn, "shield_stop"
+            return self._nearest_safe(points, v, w) if fallback else (0.0, 0.0, "shield_stop")
         # Scaling v and w together keeps the predicted path, so a contact stays where it
         # was predicted and the time to reach it becomes the horizon (or more).
         scale = max(t_slow / self.horizon_s, self.creep_ratio)
         if t_stop is not None:
             scale = min(scale, t_stop / self.horizon_s)
         return v * scale, w * scale, "shield_slow"
+
+    def _nearest_safe(self, points: np.ndarray, v: float, w: float):
+        """For a refused (v, w): its own path at creep speed, else creeping at the safe turn
+        rate nearest its (of two as near, the one slowed least), else a stop."""
+        if v == 0.0:  # a turn on the spot that would sweep into something
+            return 0.0, 0.0, "shield_stop"
+        creep_v, own_w = v * self.creep_ratio, w * self.creep_ratio
+        nearest_first = sorted((abs(float(t) - own_w), float(t)) for t in self._turn_rates)
+        best = None  # (distance from the command's turn rate, v, w)
+        for distance, w_try in [(0.0, own_w), *nearest_first]:
+            if best is not None and distance > best[0] + 1e-9:
+                break
+            v_out, w_out, state = self._decide(points, creep_v, w_try, fallback=False)
+            if state != "shield_stop" and (best is None or abs(v_out) > abs(best[1])):
+                best = (distance, v_out, w_out)
+        if best is None:
+            return 0.0, 0.0, "shield_stop"
+        return best[1], best[2], "shield_slow"
 
     def _current_points(self, pose: Pose | None) -> np.ndarray:
         if pose is None or self._scan_pose is None:

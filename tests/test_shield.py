@@ -67,9 +67,19 @@ def test_full_speed_towards_a_wall_half_a_metre_ahead_is_slowed_to_a_one_second_
     assert shield.filter(v, w) == (v, w, "clear")  # the slowed command keeps the horizon
 
 
-def test_full_speed_towards_a_wall_nearer_than_braking_allows_is_stopped():
+def test_full_speed_towards_a_wall_nearer_than_braking_allows_creeps_on_its_own_path():
+    # Front 0.21 m, stop zone 0.02 m: 0.07 m left, less than braking from 0.5 m/s allows.
     v, w, state = shield_seeing(wall_ranges(0.3)).filter(0.5, 0.0)
-    assert (v, w, state) == (0.0, 0.0, "shield_stop")
+    assert state == "shield_slow"
+    assert 0.0 < v <= 0.25 * 0.5 and w == 0.0  # creep_ratio 0.25, straight on
+    assert v * 1.0 <= 0.07  # a horizon at this speed stays out of the stop zone
+
+
+def test_at_the_stop_zone_a_wall_ahead_stops_every_forward_command():
+    # 5 mm short of the stop zone: any forward arc, even turning hard, sweeps a front corner in.
+    at_stop_zone = shield_seeing(wall_ranges(FOOTPRINT.length / 2 + 0.025))
+    for w in (0.0, 0.6, -1.2):
+        assert at_stop_zone.filter(0.5, w) == (0.0, 0.0, "shield_stop")
 
 
 def test_the_same_command_with_the_wall_behind_is_untouched():
@@ -86,17 +96,13 @@ def test_reversing_is_checked_against_the_rear():
 
 
 def test_rotation_in_place_is_allowed_when_the_turning_footprint_stays_clear():
-    # 0.35 m is beyond the corners' reach while turning (0.30 m), but too near to drive on.
-    clear_turn = shield_seeing(wall_ranges(0.35))
-    assert clear_turn.filter(0.0, 1.0) == (0.0, 1.0, "clear")
-    assert clear_turn.filter(0.5, 1.0) == (0.0, 1.0, "shield_stop")
+    # 0.35 m is beyond the corners' reach while turning (0.30 m with the slow zone).
+    assert shield_seeing(wall_ranges(0.35)).filter(0.0, 1.0) == (0.0, 1.0, "clear")
     # At 0.30 m the turning corners reach the slow zone: the turn goes on, slowed.
-    v, w, state = shield_seeing(wall_ranges(0.3)).filter(0.5, 1.0)
-    assert (v, state) == (0.0, "shield_stop") and 0.0 < w < 1.0
-    # At 0.27 m the corners would sweep into the wall: no rotation either.
-    blocked_turn = shield_seeing(wall_ranges(0.27))
-    assert blocked_turn.filter(0.5, 1.0) == (0.0, 0.0, "shield_stop")
-    assert blocked_turn.filter(0.0, 1.0) == (0.0, 0.0, "shield_stop")
+    v, w, state = shield_seeing(wall_ranges(0.3)).filter(0.0, 1.0)
+    assert (v, state) == (0.0, "shield_slow") and 0.0 < w < 1.0
+    # At 0.27 m the corners would sweep into the wall's stop zone: no rotation.
+    assert shield_seeing(wall_ranges(0.27)).filter(0.0, 1.0) == (0.0, 0.0, "shield_stop")
 
 
 def test_rounding_a_wall_end_inside_the_slow_zone_creeps_on_instead_of_stopping():
@@ -106,9 +112,13 @@ def test_rounding_a_wall_end_inside_the_slow_zone_creeps_on_instead_of_stopping(
     v, w, state = shield_seeing(wall_end_ranges(0.165 + 0.035, 0.09)).filter(0.4, 0.4)
     assert state == "shield_slow"
     assert (v, w) == pytest.approx((0.1, 0.1))  # creep_ratio 0.25
-    # 1.5 cm from the side, inside the stop zone, the same turn is refused.
+    # 1.5 cm from the side, inside the stop zone, that turn is refused; the nearest safe
+    # command creeps on past the tip (turning no further left) instead of standing there.
     inside_stop = shield_seeing(wall_end_ranges(0.165 + 0.015, 0.09))
-    assert inside_stop.filter(0.4, 0.4) == (0.0, 0.0, "shield_stop")
+    v, w, state = inside_stop.filter(0.4, 0.8)
+    assert state == "shield_slow"
+    assert 0.0 < v <= 0.1 and w <= 0.0
+    assert inside_stop.filter(v, w)[2] != "shield_stop"  # and it is safe itself
 
 
 def test_creeping_never_reaches_the_stop_zone_sooner_than_the_horizon():
@@ -125,7 +135,7 @@ def test_nan_and_inf_are_no_obstacles_but_do_not_hide_real_returns():
     blank[::3] = np.inf
     blank[1::3] = -np.inf
     assert shield_seeing(blank).filter(0.5, 0.0) == (0.5, 0.0, "clear")
-    holes = wall_ranges(0.3)
+    holes = wall_ranges(FOOTPRINT.length / 2 + 0.025)
     holes[::2] = np.nan
     assert shield_seeing(holes).filter(0.5, 0.0)[2] == "shield_stop"
 
