@@ -16,6 +16,7 @@ COMMAND_MODULES = (
     "render",
     "train",
     "evaluate",
+    "average",
     "bench",
     "scenarios",
     "serve",

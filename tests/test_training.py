@@ -382,3 +382,6 @@ def test_a_checkpoint_writes_the_served_and_the_live_policy(tmp_path):
     live = SACPolicy.load(tmp_path / "run" / "policy-live.pt", "cpu").act(obs)
     np.testing.assert_allclose(live, trainer.agent.act(obs, sample=False), atol=1e-2)
     assert np.abs(served - live).max() > 1e-3
+    # Each checkpoint's served policy is kept besides, named by its episode.
+    kept = SACPolicy.load(tmp_path / "run" / "snapshots" / "policy-e00000.pt", "cpu")
+    np.testing.assert_array_equal(kept.act(obs), served)

@@ -80,6 +80,12 @@ def write_model_card(
     teacher = "; ".join(parts) or "the plain shortest path"
     ema = agent.get("served_ema", 0.0)
     served = f"EMA of the actor's weights, rate {ema} per actor step" if ema else "the live actor"
+    if averaged := meta.get("averaged_from"):
+        at = ", ".join(str(a["episodes"]) for a in averaged)
+        served += (
+            f"; then the mean of {len(averaged)} checkpoints' served policies (episodes {at}; "
+            "`sacplanner average`)"
+        )
     state = meta.get("state", {})
     weights = cfg.get("env", {}).get("generator", {}).get("family_weights", {})
     mix = ", ".join(f"{k} {v:g}" for k, v in weights.items())

@@ -44,6 +44,7 @@ CSV_FIELDS = (
 
 def atomic_save(obj, path: Path) -> None:
     """Write to a temporary file, fsync, then rename: a kill never leaves half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
     with open(tmp, "wb") as f:
         torch.save(obj, f)
@@ -120,7 +121,11 @@ class Trainer:
             "csv_rows": self._csv_rows,
         }
         atomic_save(state, self.ckpt_path)
-        atomic_save(policy_blob(self.agent.policy_network(), self.meta()), self.out / "policy.pt")
+        served = policy_blob(self.agent.policy_network(), self.meta())
+        atomic_save(served, self.out / "policy.pt")
+        # Every checkpoint's served policy stays, for `sacplanner average` (after the
+        # checkpoint: a resumed run never finds a snapshot newer than where it resumes).
+        atomic_save(served, self.out / "snapshots" / f"policy-e{self.episodes:05d}.pt")
         if self.agent.served is not None:  # the live actor too, to measure what the EMA buys
             live = policy_blob(self.agent.policy_network(live=True), self.meta())
             atomic_save(live, self.out / "policy-live.pt")
