@@ -76,7 +76,8 @@ class ShieldSettings(BaseModel):
         0.25,
         ge=0,
         le=1,
-        description="Least fraction of a command kept while it nears the slow zone only.",
+        description="Least fraction of a command kept while it nears the slow zone; of "
+        "full speed, the most a refused command creeps at instead.",
     )
 
 

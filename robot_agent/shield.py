@@ -11,8 +11,9 @@ collision_monitor "approach" behaviour, it forward-simulates the commanded
 - the inner, stop zone: a hard limit, approached no faster than the horizon
   allows. A command that would reach it sooner than it can brake is refused and
   replaced by the nearest safe one, as a safety filter projects an action onto
-  the safe set: its own path at creep speed, else creeping at the safe turn rate
-  nearest its own, else a stop.
+  the safe set: its own path at creep speed (``creep_ratio`` of full speed, or its
+  own speed if slower), else creeping at the safe turn rate nearest its own, else
+  a stop.
 
 Why not simply stop: the first version stopped whenever a point inside the slow
 zone came any nearer or braking was too late. A policy rounding C1's divider a
@@ -148,7 +149,10 @@ class SafetyShield:
         rate nearest its (of two as near, the one slowed least), else a stop."""
         if v == 0.0:  # a turn on the spot that would sweep into something
             return 0.0, 0.0, "shield_stop"
-        creep_v, own_w = v * self.creep_ratio, w * self.creep_ratio
+        # Creep speed, or the command's own speed if slower: a slow command near an
+        # obstacle is not slowed further (that only made a robot stuck at a box stay longer).
+        scale = min(1.0, self.creep_ratio * self.limits.v_max / abs(v))
+        creep_v, own_w = v * scale, w * scale
         nearest_first = sorted((abs(float(t) - own_w), float(t)) for t in self._turn_rates)
         best = None  # (distance from the command's turn rate, v, w)
         for distance, w_try in [(0.0, own_w), *nearest_first]:

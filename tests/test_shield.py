@@ -71,7 +71,7 @@ def test_full_speed_towards_a_wall_nearer_than_braking_allows_creeps_on_its_own_
     # Front 0.21 m, stop zone 0.02 m: 0.07 m left, less than braking from 0.5 m/s allows.
     v, w, state = shield_seeing(wall_ranges(0.3)).filter(0.5, 0.0)
     assert state == "shield_slow"
-    assert 0.0 < v <= 0.25 * 0.5 and w == 0.0  # creep_ratio 0.25, straight on
+    assert 0.0 < v <= 0.25 * LIMITS.v_max and w == 0.0  # creep speed, straight on
     assert v * 1.0 <= 0.07  # a horizon at this speed stays out of the stop zone
 
 
@@ -117,8 +117,12 @@ def test_rounding_a_wall_end_inside_the_slow_zone_creeps_on_instead_of_stopping(
     inside_stop = shield_seeing(wall_end_ranges(0.165 + 0.015, 0.09))
     v, w, state = inside_stop.filter(0.4, 0.8)
     assert state == "shield_slow"
-    assert 0.0 < v <= 0.1 and w <= 0.0
+    assert 0.0 < v <= 0.25 * LIMITS.v_max and w <= 0.0  # creep speed
     assert inside_stop.filter(v, w)[2] != "shield_stop"  # and it is safe itself
+    # A command slower than creeping keeps its speed: creeping slower only made a robot
+    # that hugged C2's box stay there (the run timed out).
+    v, w, state = inside_stop.filter(0.05, 0.3)
+    assert state == "shield_slow" and v == pytest.approx(0.05) and w <= 0.0
 
 
 def test_creeping_never_reaches_the_stop_zone_sooner_than_the_horizon():
