@@ -93,6 +93,7 @@ class World:
         self.obstacles = obstacles or []
         self.footprint = footprint or Footprint()
         self._fp_points = self.footprint.points(0.5 * grid.resolution)
+        self._grown_points: dict[float, np.ndarray] = {}  # margin -> points of the grown footprint
         self.robots: dict[str, tuple[float, float, float]] = {}
         self.time = 0.0
 
@@ -139,10 +140,18 @@ class World:
         ok = self.grid.in_bounds(row, col)
         occ[row[ok], col[ok]] = True
 
-    def collides(self, x: float, y: float, yaw: float, occupied: np.ndarray | None = None) -> bool:
-        """Does the footprint at this pose overlap anything solid (or leave the map)?"""
+    def collides(
+        self,
+        x: float,
+        y: float,
+        yaw: float,
+        occupied: np.ndarray | None = None,
+        margin: float = 0.0,
+    ) -> bool:
+        """Does the footprint at this pose, grown by ``margin`` on every side, overlap
+        anything solid (or leave the map)?"""
         occ = self.static if occupied is None else occupied
-        pts = to_world_frame(self._fp_points, x, y, yaw)
+        pts = to_world_frame(self._footprint_points(margin), x, y, yaw)
         row, col = self.grid.world_to_cell(pts[:, 0], pts[:, 1])
         ok = self.grid.in_bounds(row, col)
         if not ok.all():
@@ -150,11 +159,21 @@ class World:
         if occ[row, col].any():
             return True
         # Discs are checked exactly: rasterising them to cells is coarser than contact.
-        fp_r = math.hypot(self.footprint.length, self.footprint.width) / 2
+        grown = 2 * margin
+        fp_r = math.hypot(self.footprint.length + grown, self.footprint.width + grown) / 2
         return any(
             math.hypot(ob.x - x, ob.y - y) < ob.radius + fp_r and self._disc_hits(ob, pts)
             for ob in self.obstacles
         )
+
+    def _footprint_points(self, margin: float) -> np.ndarray:
+        if margin == 0.0:
+            return self._fp_points
+        if margin not in self._grown_points:
+            fp = self.footprint
+            grown = Footprint(fp.length + 2 * margin, fp.width + 2 * margin)
+            self._grown_points[margin] = grown.points(0.5 * self.resolution)
+        return self._grown_points[margin]
 
     @staticmethod
     def _disc_hits(ob: MovingObstacle, pts: np.ndarray) -> bool:

@@ -13,7 +13,8 @@ import sacplanner
 from common.costmap import CostmapGrid
 from common.geometry import distance_and_bearing
 from sim.scenarios.training import FAMILIES, TrainingScenarioGenerator
-from training.env import OUTCOMES, PolarNavEnv
+from training.env import OUTCOMES, EnvParams, PolarNavEnv
+from training.evaluate import env_params_for
 from training.reward import (
     RewardParams,
     obstacle_proximity,
@@ -184,6 +185,19 @@ def test_collision_when_driving_into_a_wall(index):
     assert r < -env.params.reward.r_max + 1.0
     # The robot stays at its last collision-free pose.
     assert not env.episode.world.collides(env.robot.x, env.robot.y, env.robot.yaw)
+
+
+def test_a_collision_margin_ends_the_charge_earlier_and_evaluation_ignores_it():
+    def charge(margin: float) -> int:
+        env = PolarNavEnv(EnvParams(family="tight_turn", collision_margin=margin))
+        env.reset(seed=0, options={"index": 0})
+        _, _, _, info = run(env, charge_nearest_return)
+        assert info["outcome"] == "collision"
+        return info["steps"]
+
+    assert charge(0.15) < charge(0.0)
+    meta = {"config": {"env": {"collision_margin": 0.02}}, "frame_stack": 1}
+    assert env_params_for(meta).collision_margin == 0.0  # evaluation counts contact only
 
 
 def test_timeout_when_standing_still():

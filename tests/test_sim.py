@@ -218,6 +218,16 @@ def test_footprint_collides_with_a_wall_at_its_true_extent():
     assert world.collides(-0.1, 2.5, 0.0)  # off the map counts as a collision
 
 
+def test_a_margin_grows_the_footprint_on_every_side():
+    world = wall_world([MovingObstacle(3.0, 1.0, radius=0.3)])  # disc edge at x = 2.7
+    assert not world.collides(2.7, 2.5, 0.0)  # front edge at 2.91: 9 cm from the wall
+    assert world.collides(2.7, 2.5, 0.0, margin=0.10)
+    assert not world.collides(2.7, 2.5, 0.0, margin=0.05)
+    assert not world.collides(2.46, 1.0, 0.0)  # front edge 2.67: 3 cm short of the disc
+    assert world.collides(2.46, 1.0, 0.0, margin=0.04)
+    assert not world.collides(2.46, 1.0, 0.0, margin=0.02)
+
+
 def test_footprint_collides_with_a_moving_disc_exactly():
     world = wall_world([MovingObstacle(3.0, 2.5, radius=0.3)])  # disc edge at x = 2.7
     assert not world.collides(2.48, 2.5, 0.0)  # front edge 2.69: 1 cm short

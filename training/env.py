@@ -42,6 +42,12 @@ class EnvParams(BaseModel):
         description="Std of the pose error the costmap and state are built at, m "
         "(and the same number in rad for the yaw); 0: perfect localisation.",
     )
+    collision_margin: float = Field(
+        0.0,
+        ge=0,
+        description="Training only: the footprint grown by this much on every side counts "
+        "as a collision, m (evaluation counts contact: env_params_for leaves it 0).",
+    )
     state: StateParams = Field(default_factory=StateParams)
     costmap: CostmapParams = Field(default_factory=CostmapParams)
     lidar: LidarParams = Field(default_factory=LidarParams)
@@ -121,7 +127,7 @@ class PolarNavEnv(gym.Env):
         for s in step(self.robot, v_cmd, w_cmd, p.dt, p.limits, substeps=sub):
             self._place_robot()  # where the pedestrians see it during this substep
             ep.world.step(p.dt / sub)
-            if ep.world.collides(s.x, s.y, s.yaw):
+            if ep.world.collides(s.x, s.y, s.yaw, margin=p.collision_margin):
                 collided = True
                 break
             self.robot = s

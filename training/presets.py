@@ -146,6 +146,18 @@ def _edge_cpu_pure() -> TrainConfig:
     )
 
 
+# The robot agent's shield stops a command that would come within 2 cm of an obstacle
+# (robot_agent/shield.py, stop_margin); v8, trained on contact only, passes walls' ends
+# closer than that, so the shield has to take over there (docs/results.md).
+SHIELD_STOP_MARGIN = 0.02
+
+
+def _edge_cpu_margin() -> TrainConfig:
+    """edge-cpu, with coming within the shield's stop zone counted as a collision."""
+    cfg = _edge_cpu()
+    return replace(cfg, env=cfg.env.model_copy(update={"collision_margin": SHIELD_STOP_MARGIN}))
+
+
 def _smoke() -> TrainConfig:
     """A tiny network and budget: for tests and a quick look, not for a policy to ship."""
     cfg = _edge_cpu()
@@ -163,7 +175,13 @@ def _smoke() -> TrainConfig:
     )
 
 
-PRESETS = {"paper": _paper, "edge-cpu": _edge_cpu, "edge-cpu-pure": _edge_cpu_pure, "smoke": _smoke}
+PRESETS = {
+    "paper": _paper,
+    "edge-cpu": _edge_cpu,
+    "edge-cpu-margin": _edge_cpu_margin,
+    "edge-cpu-pure": _edge_cpu_pure,
+    "smoke": _smoke,
+}
 
 
 def preset(name: str) -> TrainConfig:
