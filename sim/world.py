@@ -93,7 +93,10 @@ class World:
         self.obstacles = obstacles or []
         self.footprint = footprint or Footprint()
         self._fp_points = self.footprint.points(0.5 * grid.resolution)
-        self._grown_points: dict[float, np.ndarray] = {}  # margin -> points of the grown footprint
+        # margin -> (points, half diagonal) of the footprint grown by it
+        self._grown: dict[float, tuple[np.ndarray, float]] = {
+            0.0: (self._fp_points, math.hypot(self.footprint.length, self.footprint.width) / 2)
+        }
         self.robots: dict[str, tuple[float, float, float]] = {}
         self.time = 0.0
 
@@ -151,7 +154,8 @@ class World:
         """Does the footprint at this pose, grown by ``margin`` on every side, overlap
         anything solid (or leave the map)?"""
         occ = self.static if occupied is None else occupied
-        pts = to_world_frame(self._footprint_points(margin), x, y, yaw)
+        fp_points, fp_r = self._grown_footprint(margin)
+        pts = to_world_frame(fp_points, x, y, yaw)
         row, col = self.grid.world_to_cell(pts[:, 0], pts[:, 1])
         ok = self.grid.in_bounds(row, col)
         if not ok.all():
@@ -159,21 +163,18 @@ class World:
         if occ[row, col].any():
             return True
         # Discs are checked exactly: rasterising them to cells is coarser than contact.
-        grown = 2 * margin
-        fp_r = math.hypot(self.footprint.length + grown, self.footprint.width + grown) / 2
         return any(
             math.hypot(ob.x - x, ob.y - y) < ob.radius + fp_r and self._disc_hits(ob, pts)
             for ob in self.obstacles
         )
 
-    def _footprint_points(self, margin: float) -> np.ndarray:
-        if margin == 0.0:
-            return self._fp_points
-        if margin not in self._grown_points:
+    def _grown_footprint(self, margin: float) -> tuple[np.ndarray, float]:
+        if margin not in self._grown:
             fp = self.footprint
             grown = Footprint(fp.length + 2 * margin, fp.width + 2 * margin)
-            self._grown_points[margin] = grown.points(0.5 * self.resolution)
-        return self._grown_points[margin]
+            reach = math.hypot(grown.length, grown.width) / 2
+            self._grown[margin] = (grown.points(0.5 * self.resolution), reach)
+        return self._grown[margin]
 
     @staticmethod
     def _disc_hits(ob: MovingObstacle, pts: np.ndarray) -> bool:
