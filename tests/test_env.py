@@ -343,6 +343,31 @@ def test_frame_stack_holds_the_latest_frames_newest_last():
     np.testing.assert_array_equal(obs[0:4], first[2:6])
 
 
+def test_frame_gap_stacks_states_that_many_periods_apart():
+    env = PolarNavEnv(frame_stack=2, frame_gap=3)
+    first, _ = env.reset(seed=2)
+    assert first.shape == (4, 32, 32)
+    seen = [env.last_state.image]
+    for _ in range(4):
+        obs, *_ = env.step(np.array([0.5, 0.8], np.float32))
+        seen.append(env.last_state.image)
+    # After step 4 the stack is (state of step 1, state of step 4); earlier, the reset
+    # state stands in for a past not yet seen.
+    np.testing.assert_array_equal(obs[0:2], seen[1])
+    np.testing.assert_array_equal(obs[2:4], seen[4])
+    assert not np.array_equal(seen[1], seen[4])
+
+
+def test_a_policy_trained_on_gapped_states_is_evaluated_and_served_on_them():
+    from services.inference.policy import stacking
+
+    meta = {"frame_stack": 2, "config": {"env": {"dt": 0.2, "frame_gap": 3}}}
+    assert env_params_for(meta).frame_gap == 3
+    frames, period = stacking(meta)
+    assert frames == 2 and period == pytest.approx(0.6)  # what deployment stacks
+    assert stacking({"frame_stack": 2, "config": {"env": {"dt": 0.2}}})[1] == pytest.approx(0.2)
+
+
 def test_lidar_observation_is_the_normalised_scan_and_the_waypoint():
     env = PolarNavEnv(obs="lidar", **SIZES)
     obs, info = env.reset(seed=2)

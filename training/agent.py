@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import copy
 import math
-from contextlib import nullcontext
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -57,7 +56,9 @@ class AgentConfig:
     pad: int = 4
     """Random-shift amplitude, pixels (paper: +-4)."""
     bf16: bool | None = False
-    """bf16 autocast for the forward passes; None: where the hardware has bf16 units."""
+    """bf16 autocast for the encoders' convolutions; None: where the hardware has bf16
+    units. Only the convolutions: autocast around the MLPs too re-cast their weights on
+    every pass and made a DrQ update of the edge-cpu preset 1.5x slower (docs/results.md)."""
     channels_last: bool | None = False
     """Channels-last memory format for the convolutions."""
     bc_weight: float = 0.0
@@ -123,9 +124,10 @@ class SACAgent:
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.bf16 = bf16_supported(self.device) if cfg.bf16 is None else cfg.bf16
         self.channels_last = self.bf16 if cfg.channels_last is None else cfg.channels_last
-        if self.channels_last:
-            for m in {self.encoder, self.encoder_target, self.actor_encoder}:
+        for m in {self.encoder, self.encoder_target, self.actor_encoder}:
+            if self.channels_last:
                 m.to(memory_format=torch.channels_last)
+            m.conv_dtype = torch.bfloat16 if self.bf16 else None
         self.log_alpha = torch.tensor(
             math.log(cfg.init_temperature), device=self.device, requires_grad=True
         )
@@ -149,11 +151,6 @@ class SACAgent:
         """The temperature in use (no gradient: log_alpha is trained by its own loss)."""
         return self.log_alpha.detach().exp().clamp(min=self.cfg.alpha_min)
 
-    def _autocast(self):
-        if not self.bf16:
-            return nullcontext()
-        return torch.autocast(self.device.type, dtype=torch.bfloat16)
-
     def _prep(self, obs: torch.Tensor) -> torch.Tensor:
         if self.channels_last:
             return obs.contiguous(memory_format=torch.channels_last)
@@ -166,9 +163,8 @@ class SACAgent:
         single = x.ndim == 3
         if single:
             x = x[None]
-        with self._autocast():
-            f = self.actor_encoder(self._prep(x))
-            a, _, mean = self.actor.sample(f, self.generator)
+        f = self.actor_encoder(self._prep(x))
+        a, _, mean = self.actor.sample(f, self.generator)
         out = (a if sample else mean).float().cpu().numpy()
         return out[0] if single else out
 
@@ -210,7 +206,7 @@ class SACAgent:
         a_unit = self.actor.unscale(action)
         metrics: dict[str, float] = {}
 
-        with torch.no_grad(), self._autocast():
+        with torch.no_grad():
             nxt = self._prep(self._aug(batch["next_obs"], k))
             a_next, logp_next, _ = self.actor.sample(self.actor_encoder(nxt), self.generator)
             tq1, tq2 = self.critic_target(self.encoder_target(nxt), self.actor.unscale(a_next))
@@ -218,10 +214,9 @@ class SACAgent:
             soft = soft.view(k, b).mean(0)
             target = batch["reward"] + batch["not_done"] * batch["discount"] * soft
 
-        with self._autocast():
-            seen = self._prep(self._aug(obs, m))
-            f = self.encoder(seen)
-            q1, q2 = self.critic(f, a_unit.repeat(m, 1))
+        seen = self._prep(self._aug(obs, m))
+        f = self.encoder(seen)
+        q1, q2 = self.critic(f, a_unit.repeat(m, 1))
         tgt = target.repeat(m)
         critic_loss = F.mse_loss(q1, tgt) + F.mse_loss(q2, tgt)
         self.critic_opt.zero_grad(set_to_none=True)
@@ -259,11 +254,8 @@ class SACAgent:
     ) -> dict[str, float]:
         """``critic_features``: the critic encoder's (detached) features of the augmented
         ``obs`` the critic was just trained on."""
-        with self._autocast():
-            a, logp, _ = self.actor.sample(
-                self._actor_features(obs, critic_features), self.generator
-            )
-            q1, q2 = self.critic(critic_features, self.actor.unscale(a))
+        a, logp, _ = self.actor.sample(self._actor_features(obs, critic_features), self.generator)
+        q1, q2 = self.critic(critic_features, self.actor.unscale(a))
         logp = logp.float()
         actor_loss = (self.alpha * logp - torch.min(q1, q2)).mean()
         out = {}
@@ -271,17 +263,16 @@ class SACAgent:
         if demo is not None and (w > 0 or wf > 0):
             target_unit = self.actor.unscale(demo["action"]).clamp(-0.999, 0.999)
             demo_obs = self._prep(self._aug(demo["obs"], 1))
-            with torch.no_grad(), self._autocast():
+            with torch.no_grad():
                 fd = self.encoder(demo_obs)
-            with self._autocast():
-                mu, _ = self.actor(self._actor_features(demo_obs, fd))
+            mu, _ = self.actor(self._actor_features(demo_obs, fd))
             pred = torch.tanh(mu.float())
             err = (pred - target_unit).pow(2).mean(-1)
             bc = err.mean()
             actor_loss = actor_loss + w * bc
             out["bc_loss"] = bc.item()
             if wf > 0:
-                with torch.no_grad(), self._autocast():
+                with torch.no_grad():
                     qe = torch.min(*self.critic(fd, target_unit))
                     qp = torch.min(*self.critic(fd, pred.detach()))
                 keep = (qe > qp).float()
@@ -316,8 +307,7 @@ class SACAgent:
         loss = torch.tensor(0.0)
         for _ in range(updates):
             demo = demo_sampler()
-            with self._autocast():
-                mu, _ = self.actor(self.actor_encoder(self._prep(self._aug(demo["obs"], 1))))
+            mu, _ = self.actor(self.actor_encoder(self._prep(self._aug(demo["obs"], 1))))
             loss = F.mse_loss(
                 torch.tanh(mu.float()), self.actor.unscale(demo["action"]).clamp(-0.999, 0.999)
             )

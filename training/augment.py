@@ -3,7 +3,20 @@
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
+
+
+def replicate_pad(images: torch.Tensor, pad: int) -> torch.Tensor:
+    """(B, C, H, W) -> (B, C, H + 2 pad, W + 2 pad), border pixels repeated, in any dtype
+    (``F.pad`` replicate wants float; the replay's images are uint8). Slice copies: 10x
+    faster than ``index_select`` with clamped indices on CPU."""
+    b, c, h, w = images.shape
+    out = images.new_empty(b, c, h + 2 * pad, w + 2 * pad)
+    out[:, :, pad : pad + h, pad : pad + w] = images
+    out[:, :, :pad, pad : pad + w] = images[:, :, :1]
+    out[:, :, pad + h :, pad : pad + w] = images[:, :, -1:]
+    out[..., :pad] = out[..., pad : pad + 1]
+    out[..., pad + w :] = out[..., pad + w - 1 : pad + w]
+    return out
 
 
 def random_shift(
@@ -16,11 +29,14 @@ def random_shift(
     if pad <= 0:
         return images
     b, c, h, w = images.shape
-    padded = F.pad(images.float(), (pad, pad, pad, pad), mode="replicate")
+    padded = replicate_pad(images, pad)
+    width = w + 2 * pad
     shifts = torch.randint(0, 2 * pad + 1, (b, 2), device=images.device, generator=generator)
-    rows = torch.arange(h, device=images.device)[None, :] + shifts[:, :1]  # (B, H)
-    cols = torch.arange(w, device=images.device)[None, :] + shifts[:, 1:]  # (B, W)
-    # Two gathers (rows, then columns) instead of one 3-index lookup: 2-3x faster on CPU.
-    out = padded.gather(2, rows[:, None, :, None].expand(b, c, h, w + 2 * pad))
-    out = out.gather(3, cols[:, None, None, :].expand(b, c, h, w))
-    return out.to(images.dtype)
+    # One gather over the flattened padded image, in the images' own dtype (uint8 in
+    # training): 6x faster than two float gathers, which took a fifth of a DrQ update.
+    crop = torch.arange(h, device=images.device)[:, None] * width + torch.arange(w).to(
+        images.device
+    )
+    index = crop.reshape(1, 1, h * w) + (shifts[:, 0] * width + shifts[:, 1])[:, None, None]
+    flat = padded.reshape(b, c, -1).gather(2, index.expand(b, c, h * w))
+    return flat.reshape(b, c, h, w)

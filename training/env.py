@@ -30,7 +30,10 @@ AGENT_ID = "agent"  # the robot's name in the world: pedestrians react to it, it
 
 class EnvParams(BaseModel):
     obs: ObsName = Field("polar", description="State representation.")
-    frame_stack: int = Field(1, ge=1, description="Consecutive states stacked on channels.")
+    frame_stack: int = Field(1, ge=1, description="States stacked on channels.")
+    frame_gap: int = Field(
+        1, ge=1, description="Control periods between stacked states (1: consecutive)."
+    )
     dt: float = Field(0.2, gt=0, description="Control period, s (paper: 0.2 s).")
     split: Literal["train", "eval", "test"] = Field("train", description="Seed split.")
     family: str | None = Field(None, description="Draw only this family (None: the mix).")
@@ -87,7 +90,8 @@ class PolarNavEnv(gym.Env):
         self._seed = 0
         self._index = 0
         self.episode: Episode | None = None
-        self._frames: deque = deque(maxlen=p.frame_stack)
+        # Every state of the stacked span; every frame_gap-th of them is stacked.
+        self._frames: deque = deque(maxlen=(p.frame_stack - 1) * p.frame_gap + 1)
 
     # -- gymnasium API -------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -113,7 +117,7 @@ class PolarNavEnv(gym.Env):
         self._place_robot()
         obs_frame, _ = self._observe()
         self._frames.clear()
-        for _ in range(self.params.frame_stack):
+        for _ in range(self._frames.maxlen):
             self._frames.append(obs_frame)
         return self._stacked(), self._info("running")
 
@@ -211,7 +215,7 @@ class PolarNavEnv(gym.Env):
         return state.image, state
 
     def _stacked(self):
-        return np.concatenate(list(self._frames), axis=0)
+        return np.concatenate(list(self._frames)[:: self.params.frame_gap], axis=0)
 
     def _info(self, outcome: str) -> dict:
         d, b = self._goal_polar()

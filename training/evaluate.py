@@ -49,7 +49,8 @@ def env_params_for(meta: dict | None, split: str = "eval") -> EnvParams:
     if meta and meta.get("obs"):
         params = params.model_copy(update={"obs": meta["obs"]})
     if meta:
-        params = params.model_copy(update={"frame_stack": stacking(meta)[0]})
+        gap = meta.get("config", {}).get("env", {}).get("frame_gap", 1)
+        params = params.model_copy(update={"frame_stack": stacking(meta)[0], "frame_gap": gap})
     return params
 
 

@@ -158,6 +158,15 @@ def _edge_cpu_margin() -> TrainConfig:
     return replace(cfg, env=cfg.env.model_copy(update={"collision_margin": SHIELD_STOP_MARGIN}))
 
 
+def _edge_cpu_gap() -> TrainConfig:
+    """edge-cpu, its two stacked states 0.6 s apart instead of 0.2 s. v8's four pedestrian
+    collisions in 1,000 report episodes were all crossing pedestrians it drove into at full
+    speed (standing still, none is hit): a pedestrian crossing at 0.5 m/s moves under one
+    5.6-degree angle row in 0.2 s at 1.5 m, two to three rows in 0.6 s."""
+    cfg = _edge_cpu()
+    return replace(cfg, env=cfg.env.model_copy(update={"frame_gap": 3}))
+
+
 def _smoke() -> TrainConfig:
     """A tiny network and budget: for tests and a quick look, not for a policy to ship."""
     cfg = _edge_cpu()
@@ -178,6 +187,7 @@ def _smoke() -> TrainConfig:
 PRESETS = {
     "paper": _paper,
     "edge-cpu": _edge_cpu,
+    "edge-cpu-gap": _edge_cpu_gap,
     "edge-cpu-margin": _edge_cpu_margin,
     "edge-cpu-pure": _edge_cpu_pure,
     "smoke": _smoke,

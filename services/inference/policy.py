@@ -35,7 +35,13 @@ class NetworkConfig:
 
 
 class Encoder(nn.Module):
-    """Convs -> flatten -> linear -> LayerNorm -> tanh (the paper's encoder)."""
+    """Convs -> flatten -> linear -> LayerNorm -> tanh (the paper's encoder).
+
+    ``conv_dtype``: where set (training sets bfloat16 on hardware with bf16 units), the
+    convolutions run under autocast to it; the head and everything after stay fp32.
+    """
+
+    conv_dtype: torch.dtype | None = None
 
     def __init__(self, cfg: NetworkConfig):
         super().__init__()
@@ -54,8 +60,14 @@ class Encoder(nn.Module):
         )
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        x = obs.float() / 255.0  # uint8 images in, features out
-        return self.head(self.convs(x).flatten(1))
+        # uint8 images in, features out
+        if self.conv_dtype is None:
+            return self.head(self.convs(obs.float() / 255.0).flatten(1))
+        # Scaled in the convolutions' dtype: the autocast would cast an fp32 copy anyway.
+        x = obs.to(self.conv_dtype).mul_(1.0 / 255.0)
+        with torch.autocast(x.device.type, dtype=self.conv_dtype):
+            maps = self.convs(x)
+        return self.head(maps.float().flatten(1))
 
 
 def mlp(inp: int, hidden: int, out: int, layers: int) -> nn.Sequential:
@@ -169,7 +181,8 @@ TRAINING_PERIOD = 0.2  # s between stacked states where a checkpoint does not sa
 
 def stacking(meta: dict) -> tuple[int, float]:
     """(states stacked on the channels, seconds between them) of a checkpoint's meta."""
-    period = meta.get("config", {}).get("env", {}).get("dt", TRAINING_PERIOD)
+    env = meta.get("config", {}).get("env", {})
+    period = env.get("dt", TRAINING_PERIOD) * env.get("frame_gap", 1)
     return int(meta.get("frame_stack", 1)), float(period)
 
 
