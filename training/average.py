@@ -15,6 +15,8 @@ from pathlib import Path
 
 import torch
 
+from services.inference.policy import stacking
+
 # What must be equal for two checkpoints to count as the same run's.
 SAME_RUN_META = ("seed", "algo", "obs", "state", "frame_stack")
 
@@ -31,6 +33,8 @@ def average_policies(paths: Sequence[Path]) -> dict:
         for key in SAME_RUN_META:
             if blob["meta"].get(key) != first["meta"].get(key):
                 raise ValueError(f"{path}: another run than {paths[0]} (meta {key!r} differs)")
+        if stacking(blob["meta"]) != stacking(first["meta"]):
+            raise ValueError(f"{path}: another run than {paths[0]} (states stacked otherwise)")
         if blob["policy"].keys() != first["policy"].keys():
             raise ValueError(f"{path}: other parameters than {paths[0]}")
     weights = {}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import platform
+import shlex
 import shutil
 from pathlib import Path
 
@@ -95,7 +96,7 @@ def write_model_card(
         f"--episodes {rep['overall']['episodes']} --seed {rep['seed']}"
     )
     rows = [
-        ("preset", "edge-cpu (`training/presets.py`)"),
+        ("preset", f"{_preset_name(cfg, command)} (`training/presets.py`)"),
         ("algorithm", algo),
         ("seed", meta.get("seed")),
         (
@@ -145,7 +146,15 @@ def write_model_card(
     out_md.write_text(text + "\n")
 
 
+def _preset_name(cfg: dict, command: str) -> str:
+    """The run's preset: its meta's (runs since the name was recorded), else the command's."""
+    if cfg.get("name"):
+        return cfg["name"]
+    words = shlex.split(command)
+    return words[words.index("--preset") + 1] if "--preset" in words[:-1] else "unrecorded"
+
+
 def _stacking(frames: int, period: float) -> str:
     if frames <= 1:
         return "; one state per step, as the paper"
-    return f"; {frames} consecutive states {period} s apart stacked on the channels"
+    return f"; {frames} states {period:g} s apart stacked on the channels"

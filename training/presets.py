@@ -16,6 +16,8 @@ from training.env import EnvParams
 
 @dataclass
 class TrainConfig:
+    name: str = "custom"
+    """The preset it came from (recorded in the run's meta, shown in the model card)."""
     agent: AgentConfig = field(default_factory=AgentConfig)
     """The SAC agent."""
     env: EnvParams = field(default_factory=EnvParams)
@@ -197,4 +199,4 @@ PRESETS = {
 def preset(name: str) -> TrainConfig:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
-    return PRESETS[name]()
+    return replace(PRESETS[name](), name=name)

@@ -45,6 +45,8 @@ def run(args) -> dict:
     for name in args.presets.split(","):
         cfg = preset(name)
         batch = _batch(cfg.agent.network.obs_shape, cfg.batch_size, torch)
+        half = cfg.batch_size // 2
+        demo_batch = {"obs": batch["obs"][:half], "action": batch["action"][:half]}
         n = args.updates if name != "paper" else max(3, args.updates // 5)
         for algo in args.algos.split(","):
             variants = {
@@ -59,12 +61,16 @@ def run(args) -> dict:
                 }
             base = None
             for tag, extra in variants.items():
-                agent = SACAgent(replace(cfg.agent, algo=algo, **extra))
+                # An update as training makes it once past the critic's warm-up: the actor
+                # every second one, with the BC terms on half a batch of demonstrations
+                # where the preset has them.
+                agent = SACAgent(replace(cfg.agent, algo=algo, critic_warmup_updates=0, **extra))
+                demo = demo_batch if agent.bc_active() else None
                 for _ in range(2):
-                    agent.update(batch)
+                    agent.update(batch, demo)
                 t0 = time.perf_counter()
                 for _ in range(n):
-                    agent.update(batch)
+                    agent.update(batch, demo)
                 ups = n / (time.perf_counter() - t0)
                 figures[f"{name}_{algo}_{tag}_updates_per_s"] = round(ups, 2)
                 if base is None:
