@@ -30,6 +30,13 @@ def test_states_are_picked_by_age_not_by_count():
     assert _values(out) == [1, 3, 5]
 
 
+def test_a_fast_stream_still_finds_states_a_long_period_back():
+    h = FrameHistory(2, 0.6)  # a policy trained on states 0.6 s apart
+    for k in range(60):  # 40 Hz: the state 0.6 s back is 24 states back
+        out = h.stack("r1", 1.0 + 0.025 * k, _img(k))
+    assert _values(out) == [35, 59]
+
+
 def test_a_gap_in_the_stream_is_not_bridged_with_an_old_state():
     h = FrameHistory(2, 0.2)
     h.stack("r1", 10.0, _img(1))

@@ -1,8 +1,9 @@
 """Per-robot history of polar states, stacked as the policy was trained on them.
 
-A policy trained on ``frames`` consecutive states ``period`` seconds apart (the training
-env's control period) gets, for each robot, its newest state and the ones it saw about
-``period``, ``2 * period``, ... seconds before, by the robot's own scan stamps. Where
+A policy trained on ``frames`` states ``period`` seconds apart (the training env's
+control period times its ``frame_gap``) gets, for each robot, its newest state and the
+ones it saw about ``period``, ``2 * period``, ... seconds before, by the robot's own scan
+stamps. Where
 no state of that age is at hand (the robot's first tick, a gap in its stream, a restart)
 the next newer one stands in, as the training env repeats its first state at a reset: a
 policy never sees a stale past as if it were recent.
@@ -13,6 +14,8 @@ from __future__ import annotations
 from collections import deque
 
 import numpy as np
+
+MAX_KEPT = 256  # states per robot: 0.6 s apart at a 100 Hz stream, with room
 
 
 class FrameHistory:
@@ -30,7 +33,8 @@ class FrameHistory:
             return image
         if stamp is None:
             return np.concatenate([image] * self.frames, axis=0)
-        seen = self._seen.setdefault(robot_id, deque(maxlen=8 * self.frames))
+        # Pruned by age below; the cap only bounds a robot that floods stamps.
+        seen = self._seen.setdefault(robot_id, deque(maxlen=MAX_KEPT))
         if seen and stamp == seen[-1][0]:  # the same scan planned again
             seen.pop()
         elif seen and stamp < seen[-1][0]:  # the robot's clock went back: a restart
