@@ -3,10 +3,9 @@
 A policy trained on ``frames`` states ``period`` seconds apart (the training env's
 control period times its ``frame_gap``) gets, for each robot, its newest state and the
 ones it saw about ``period``, ``2 * period``, ... seconds before, by the robot's own scan
-stamps. Where
-no state of that age is at hand (the robot's first tick, a gap in its stream, a restart)
-the next newer one stands in, as the training env repeats its first state at a reset: a
-policy never sees a stale past as if it were recent.
+stamps. Where no state of that age is at hand (the robot's first tick, a gap in its
+stream, a restart) the next newer one stands in, as the training env repeats its first
+state at a reset: a policy never sees a stale past as if it were recent.
 """
 
 from __future__ import annotations
