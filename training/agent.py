@@ -58,7 +58,7 @@ class AgentConfig:
     bf16: bool | None = False
     """bf16 autocast for the encoders' convolutions; None: where the hardware has bf16
     units. Only the convolutions: autocast around the MLPs too re-cast their weights on
-    every pass and made a DrQ update of the edge-cpu preset 1.5x slower (docs/results.md)."""
+    every pass, an eighth of an edge-cpu DrQ update in a profile (docs/results.md)."""
     channels_last: bool | None = False
     """Channels-last memory format for the convolutions."""
     bc_weight: float = 0.0

@@ -34,9 +34,8 @@ def random_shift(
     shifts = torch.randint(0, 2 * pad + 1, (b, 2), device=images.device, generator=generator)
     # One gather over the flattened padded image, in the images' own dtype (uint8 in
     # training): 6x faster than two float gathers, which took a fifth of a DrQ update.
-    crop = torch.arange(h, device=images.device)[:, None] * width + torch.arange(w).to(
-        images.device
-    )
+    rows = torch.arange(h, device=images.device)[:, None]
+    crop = rows * width + torch.arange(w, device=images.device)
     index = crop.reshape(1, 1, h * w) + (shifts[:, 0] * width + shifts[:, 1])[:, None, None]
     flat = padded.reshape(b, c, -1).gather(2, index.expand(b, c, h * w))
     return flat.reshape(b, c, h, w)
