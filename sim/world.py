@@ -150,9 +150,11 @@ class World:
         yaw: float,
         occupied: np.ndarray | None = None,
         margin: float = 0.0,
+        discs: bool = True,
     ) -> bool:
         """Does the footprint at this pose, grown by ``margin`` on every side, overlap
-        anything solid (or leave the map)?"""
+        anything solid (or leave the map)? ``discs`` False: the grid only, not the moving
+        obstacles where they stand now (for a pose some time ahead)."""
         occ = self.static if occupied is None else occupied
         fp_points, fp_r = self._grown_footprint(margin)
         pts = to_world_frame(fp_points, x, y, yaw)
@@ -162,6 +164,8 @@ class World:
             return True
         if occ[row, col].any():
             return True
+        if not discs:
+            return False
         # Discs are checked exactly: rasterising them to cells is coarser than contact.
         return any(
             math.hypot(ob.x - x, ob.y - y) < ob.radius + fp_r and self._disc_hits(ob, pts)

@@ -232,6 +232,7 @@ def test_footprint_collides_with_a_moving_disc_exactly():
     world = wall_world([MovingObstacle(3.0, 2.5, radius=0.3)])  # disc edge at x = 2.7
     assert not world.collides(2.48, 2.5, 0.0)  # front edge 2.69: 1 cm short
     assert world.collides(2.5, 2.5, 0.0)  # front edge 2.71: 1 cm into it
+    assert not world.collides(2.5, 2.5, 0.0, discs=False)  # the grid alone: free there
 
 
 def test_other_robots_are_solid_but_not_oneself():

@@ -176,3 +176,20 @@ def test_eval_scores_the_teacher_with_its_options(tmp_path):
     # Foreseeing the pedestrians changes what the teacher does in some episode.
     returns = [[e["return"] for e in r["episodes_detail"]] for r in reports.values()]
     assert returns[0] != returns[1]
+
+
+def test_the_escaping_teacher_stands_off_a_pedestrian_the_plain_one_drives_into():
+    # A held-out episode where the crossing pedestrian's walk comes over the robot on its
+    # way: driving on as planned meets it, the escape (stand or back off) lets it pass.
+    outcomes = {}
+    for escape in (False, True):
+        env = PolarNavEnv(EnvParams(split="eval", family="moving_obstacle"))
+        env.reset(seed=2, options={"index": 58})
+        params = ExpertParams(keep_left=0.25, predict_s=2.5, escape=escape)
+        expert = Expert(env.params.limits, params)
+        for _ in range(env.max_steps):
+            _, _, terminated, truncated, info = env.step(expert.action(env))
+            if terminated or truncated:
+                break
+        outcomes[escape] = info["outcome"]
+    assert outcomes == {False: "collision", True: "goal"}

@@ -11,12 +11,15 @@ of where the pedestrians walk, so that it lets them pass instead of walking into
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from pydantic import BaseModel, Field
 
 from common.costmap import CostmapGrid
 from services.inference.planners.base import PlannerInput
 from services.inference.planners.shortest_path import ShortestPathParams, ShortestPathPlanner
+from sim.kinematics import step
 from training.env import PolarNavEnv
 
 
@@ -31,6 +34,12 @@ class ExpertParams(BaseModel):
     predict_step_s: float = Field(0.1, gt=0, description="Time step of that prediction, s.")
     yield_distance: float = Field(
         1.5, gt=0, description="Length of its own path checked against the walks, m."
+    )
+    escape: bool = Field(
+        False,
+        description="Where a walk comes over the robot and the plan would meet it, take "
+        "whichever of plan, standing and slowly backing off keeps farthest from it "
+        "(False: drive on as planned).",
     )
 
 
@@ -60,7 +69,10 @@ class Expert:
             return None
         if "path" in out.info and self.must_yield(env, out.info["path"]):
             return np.zeros(2, np.float32)
-        return np.array([out.v, out.w], np.float32)
+        planned = np.array([out.v, out.w], np.float32)
+        if self.params.escape and self.walk_over_robot(env):
+            return self.escape(env, planned)
+        return planned
 
     def walks(self, env: PolarNavEnv) -> list[tuple[np.ndarray, float]]:
         """Each moving obstacle's next ``predict_s`` of positions (T, 2) at its current
@@ -78,15 +90,56 @@ class Expert:
                 out.append((pos, ob.radius + env.params.costmap.circumscribed_radius))
         return out
 
+    def walk_over_robot(self, env: PolarNavEnv) -> bool:
+        """Does a pedestrian's coming walk pass over the robot where it stands?"""
+        here = np.array([[env.robot.x, env.robot.y]])
+        return any(_closest(here, pos) < reach for pos, reach in self.walks(env))
+
+    def escape(self, env: PolarNavEnv, planned: np.ndarray) -> np.ndarray:
+        """The plan where its rollout keeps clear of every walk; else whichever of the
+        plan, standing and backing off at half the reverse limit keeps farthest from the
+        walks at the same instants (rollouts held for ``predict_s`` on the env's drive
+        model, off the static obstacles). Measured: backing off at full reverse speed or
+        turning away lost sight of the waypoint in 7 of 300 episodes (docs/results.md)."""
+        if self._clearance(env, planned) > 0:
+            return planned  # the plan keeps clear of the walk on its own
+        lim = env.params.limits
+        candidates = [
+            planned,
+            np.zeros(2, np.float32),
+            np.array([lim.v_min / 2, 0.0], np.float32),
+        ]
+        return max(candidates, key=lambda c: self._clearance(env, c))
+
+    def _clearance(self, env: PolarNavEnv, command: np.ndarray) -> float:
+        """The least margin (m) between the robot holding ``command`` and the walks, at the
+        walks' instants; -inf where the rollout meets a static obstacle."""
+        p, world = self.params, env.episode.world
+        state, least = env.robot, math.inf
+        walks = self.walks(env)
+        for k in range(1, len(walks[0][0]) if walks else 1):
+            state = step(
+                state,
+                float(command[0]),
+                float(command[1]),
+                p.predict_step_s,
+                env.params.limits,
+                substeps=1,
+            )[-1]
+            if world.collides(state.x, state.y, state.yaw, discs=False):
+                return -math.inf
+            for pos, reach in walks:
+                least = min(least, math.hypot(pos[k, 0] - state.x, pos[k, 1] - state.y) - reach)
+        return least
+
     def must_yield(self, env: PolarNavEnv, path: np.ndarray) -> bool:
         """Does the first ``yield_distance`` of ``path`` cross a pedestrian's coming walk?
         Not when the walk comes over the robot where it stands: waiting there is being
-        hit, driving on takes it off the pedestrian's line."""
+        hit (``escape`` picks the way out)."""
         walks = self.walks(env)
         if not walks:
             return False
-        here = np.array([[env.robot.x, env.robot.y]])
-        if any(_closest(here, pos) < reach for pos, reach in walks):
+        if self.walk_over_robot(env):
             return False
         steps = np.hypot(*np.diff(path, axis=0).T)
         ahead = path[1:][np.cumsum(steps) <= self.params.yield_distance]

@@ -127,13 +127,15 @@ def planner_actor(planner) -> Callable:
     return lambda envs, obs: np.stack([expert_action(e, planner) for e in envs])
 
 
-def teacher_actor(keep_left: float | None = None, predict_s: float | None = None) -> Callable:
+def teacher_actor(
+    keep_left: float | None = None, predict_s: float | None = None, escape: bool | None = None
+) -> Callable:
     """The training teacher of the edge-cpu preset, its options overridden where given."""
     from training.demos import Expert
     from training.presets import preset
 
     cfg = preset("edge-cpu")
-    given = {"keep_left": keep_left, "predict_s": predict_s}
+    given = {"keep_left": keep_left, "predict_s": predict_s, "escape": escape}
     params = cfg.expert.model_copy(update={k: v for k, v in given.items() if v is not None})
     expert = Expert(cfg.env.limits, params)
     return lambda envs, obs: np.stack([expert.action(e) for e in envs])

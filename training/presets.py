@@ -169,6 +169,14 @@ def _edge_cpu_gap() -> TrainConfig:
     return replace(cfg, env=cfg.env.model_copy(update={"frame_gap": 3}))
 
 
+def _edge_cpu_escape() -> TrainConfig:
+    """edge-cpu with the teacher that, where a pedestrian's walk comes over the robot,
+    stands or backs off instead of driving on: on 500 held-out moving-obstacle episodes
+    (eval seed 2) 11 collisions -> 1 (docs/results.md). Not trained yet."""
+    cfg = _edge_cpu()
+    return replace(cfg, expert=cfg.expert.model_copy(update={"escape": True}))
+
+
 def _smoke() -> TrainConfig:
     """A tiny network and budget: for tests and a quick look, not for a policy to ship."""
     cfg = _edge_cpu()
@@ -189,6 +197,7 @@ def _smoke() -> TrainConfig:
 PRESETS = {
     "paper": _paper,
     "edge-cpu": _edge_cpu,
+    "edge-cpu-escape": _edge_cpu_escape,
     "edge-cpu-gap": _edge_cpu_gap,
     "edge-cpu-margin": _edge_cpu_margin,
     "edge-cpu-pure": _edge_cpu_pure,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
@@ -22,6 +23,12 @@ def register(sub) -> None:
     )
     p.add_argument("--keep-left", type=float, default=None, help="teacher: keep_left")
     p.add_argument("--predict-s", type=float, default=None, help="teacher: predict_s")
+    p.add_argument(
+        "--escape",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="teacher: escape (where a pedestrian's walk comes over the robot)",
+    )
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0, help="seed of the eval split")
     p.add_argument("--family", default=None, help="one scenario family only")
@@ -40,7 +47,11 @@ def _actor(args):
         policy = SACPolicy.load(args.policy, args.device)
         return policy_actor(policy), env_params_for(policy.meta), str(args.policy)
     if args.planner == "teacher":
-        return teacher_actor(args.keep_left, args.predict_s), env_params_for(None), "teacher"
+        return (
+            teacher_actor(args.keep_left, args.predict_s, args.escape),
+            env_params_for(None),
+            "teacher",
+        )
     from services.inference.registry import make_planner
 
     return planner_actor(make_planner(args.planner)), env_params_for(None), args.planner
