@@ -67,11 +67,12 @@ class Expert:
         out = self.planner.plan(_planner_input(env, env.last_costmap))
         if skip_no_path and out.info.get("status") == "no_path":
             return None
-        if "path" in out.info and self.must_yield(env, out.info["path"]):
+        walks = self.walks(env)
+        if "path" in out.info and self.must_yield(env, out.info["path"], walks):
             return np.zeros(2, np.float32)
         planned = np.array([out.v, out.w], np.float32)
-        if self.params.escape and self.walk_over_robot(env):
-            return self.escape(env, planned)
+        if self.params.escape and self.walk_over_robot(env, walks):
+            return self.escape(env, planned, walks)
         return planned
 
     def walks(self, env: PolarNavEnv) -> list[tuple[np.ndarray, float]]:
@@ -90,18 +91,18 @@ class Expert:
                 out.append((pos, ob.radius + env.params.costmap.circumscribed_radius))
         return out
 
-    def walk_over_robot(self, env: PolarNavEnv) -> bool:
+    def walk_over_robot(self, env: PolarNavEnv, walks: list) -> bool:
         """Does a pedestrian's coming walk pass over the robot where it stands?"""
         here = np.array([[env.robot.x, env.robot.y]])
-        return any(_closest(here, pos) < reach for pos, reach in self.walks(env))
+        return any(_closest(here, pos) < reach for pos, reach in walks)
 
-    def escape(self, env: PolarNavEnv, planned: np.ndarray) -> np.ndarray:
+    def escape(self, env: PolarNavEnv, planned: np.ndarray, walks: list) -> np.ndarray:
         """The plan where its rollout keeps clear of every walk; else whichever of the
         plan, standing and backing off at half the reverse limit keeps farthest from the
         walks at the same instants (rollouts held for ``predict_s`` on the env's drive
         model, off the static obstacles). Measured: backing off at full reverse speed or
         turning away lost sight of the waypoint in 7 of 300 episodes (docs/results.md)."""
-        if self._clearance(env, planned) > 0:
+        if self._clearance(env, planned, walks) > 0:
             return planned  # the plan keeps clear of the walk on its own
         lim = env.params.limits
         candidates = [
@@ -109,15 +110,14 @@ class Expert:
             np.zeros(2, np.float32),
             np.array([lim.v_min / 2, 0.0], np.float32),
         ]
-        return max(candidates, key=lambda c: self._clearance(env, c))
+        return max(candidates, key=lambda c: self._clearance(env, c, walks))
 
-    def _clearance(self, env: PolarNavEnv, command: np.ndarray) -> float:
+    def _clearance(self, env: PolarNavEnv, command: np.ndarray, walks: list) -> float:
         """The least margin (m) between the robot holding ``command`` and the walks, at the
         walks' instants; -inf where the rollout meets a static obstacle."""
         p, world = self.params, env.episode.world
         state, least = env.robot, math.inf
-        walks = self.walks(env)
-        for k in range(1, len(walks[0][0]) if walks else 1):
+        for k in range(1, len(walks[0][0])):
             state = step(
                 state,
                 float(command[0]),
@@ -132,14 +132,15 @@ class Expert:
                 least = min(least, math.hypot(pos[k, 0] - state.x, pos[k, 1] - state.y) - reach)
         return least
 
-    def must_yield(self, env: PolarNavEnv, path: np.ndarray) -> bool:
-        """Does the first ``yield_distance`` of ``path`` cross a pedestrian's coming walk?
-        Not when the walk comes over the robot where it stands: waiting there is being
-        hit (``escape`` picks the way out)."""
-        walks = self.walks(env)
+    def must_yield(self, env: PolarNavEnv, path: np.ndarray, walks: list | None = None) -> bool:
+        """Does the first ``yield_distance`` of ``path`` cross a pedestrian's coming walk
+        (``walks``: as ``walks(env)`` gives them, computed here if not given)? Not when the
+        walk comes over the robot where it stands: waiting there may be being hit (with
+        ``escape``, the teacher stands there only where that keeps farther from it)."""
+        walks = self.walks(env) if walks is None else walks
         if not walks:
             return False
-        if self.walk_over_robot(env):
+        if self.walk_over_robot(env, walks):
             return False
         steps = np.hypot(*np.diff(path, axis=0).T)
         ahead = path[1:][np.cumsum(steps) <= self.params.yield_distance]
