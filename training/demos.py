@@ -102,15 +102,15 @@ class Expert:
         walks at the same instants (rollouts held for ``predict_s`` on the env's drive
         model, off the static obstacles). Measured: backing off at full reverse speed or
         turning away lost sight of the waypoint in 7 of 300 episodes (docs/results.md)."""
-        if self._clearance(env, planned, walks) > 0:
+        best = (self._clearance(env, planned, walks), planned)
+        if best[0] > 0:
             return planned  # the plan keeps clear of the walk on its own
         lim = env.params.limits
-        candidates = [
-            planned,
-            np.zeros(2, np.float32),
-            np.array([lim.v_min / 2, 0.0], np.float32),
-        ]
-        return max(candidates, key=lambda c: self._clearance(env, c, walks))
+        for other in (np.zeros(2, np.float32), np.array([lim.v_min / 2, 0.0], np.float32)):
+            clearance = self._clearance(env, other, walks)
+            if clearance > best[0]:  # a tie keeps the plan
+                best = (clearance, other)
+        return best[1]
 
     def _clearance(self, env: PolarNavEnv, command: np.ndarray, walks: list) -> float:
         """The least margin (m) between the robot holding ``command`` and the walks, at the

@@ -13,7 +13,7 @@ from collections.abc import Callable
 import numpy as np
 
 from common.polar import StateParams
-from services.inference.policy import stacking
+from services.inference.policy import frame_gap, stacking
 from training.env import OUTCOMES, EnvParams, PolarNavEnv
 
 Z95 = 1.959963984540054
@@ -49,8 +49,8 @@ def env_params_for(meta: dict | None, split: str = "eval") -> EnvParams:
     if meta and meta.get("obs"):
         params = params.model_copy(update={"obs": meta["obs"]})
     if meta:
-        gap = meta.get("config", {}).get("env", {}).get("frame_gap", 1)
-        params = params.model_copy(update={"frame_stack": stacking(meta)[0], "frame_gap": gap})
+        stack = {"frame_stack": stacking(meta)[0], "frame_gap": frame_gap(meta)}
+        params = params.model_copy(update=stack)
     return params
 
 

@@ -179,10 +179,14 @@ class SACPolicy:
 TRAINING_PERIOD = 0.2  # s between stacked states where a checkpoint does not say (paper)
 
 
+def frame_gap(meta: dict) -> int:
+    """Control periods between a checkpoint's stacked states (1 for runs before the gap)."""
+    return int(meta.get("config", {}).get("env", {}).get("frame_gap", 1))
+
+
 def stacking(meta: dict) -> tuple[int, float]:
     """(states stacked on the channels, seconds between them) of a checkpoint's meta."""
-    env = meta.get("config", {}).get("env", {})
-    period = env.get("dt", TRAINING_PERIOD) * env.get("frame_gap", 1)
+    period = meta.get("config", {}).get("env", {}).get("dt", TRAINING_PERIOD) * frame_gap(meta)
     return int(meta.get("frame_stack", 1)), float(period)
 
 
