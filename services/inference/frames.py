@@ -56,6 +56,3 @@ class FrameHistory:
 
     def forget(self, robot_id: str) -> None:
         self._seen.pop(robot_id, None)
-
-    def clear(self) -> None:
-        self._seen.clear()

@@ -47,8 +47,5 @@ class LocalPlanner(ABC):
         """Commands for many robots; planners that gain from batching override this."""
         return [self.plan(i) for i in inputs]
 
-    def reset(self) -> None:  # noqa: B027 - optional hook, most planners are stateless
-        """Forget per-robot history (new goal)."""
-
-    def forget(self, robot_id: str) -> None:  # noqa: B027 - optional hook, as reset
+    def forget(self, robot_id: str) -> None:  # noqa: B027 - optional hook, most planners are stateless
         """Forget one robot's history (the robot is gone)."""

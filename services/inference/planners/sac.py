@@ -55,8 +55,5 @@ class SACPlanner(LocalPlanner):
             for a, s in zip(actions, states, strict=True)
         ]
 
-    def reset(self) -> None:
-        self.history.clear()
-
     def forget(self, robot_id: str) -> None:
         self.history.forget(robot_id)
