@@ -8,10 +8,12 @@ import numpy as np
 import pytest
 
 from common.messages import LaserScan
+from robot_agent.agent import ShieldSettings
 from robot_agent.shield import SafetyShield, scan_points
 from sim.kinematics import DriveLimits
 from sim.lidar import LidarParams
 from sim.world import Footprint
+from training.presets import SHIELD_STOP_MARGIN, preset
 
 FOOTPRINT = Footprint(length=0.42, width=0.33)
 LIMITS = DriveLimits()
@@ -181,9 +183,6 @@ def test_margins_must_be_ordered():
 def test_the_margin_preset_trains_on_the_stop_zone_the_robot_shields():
     """edge-cpu-margin counts entering the shield's stop zone as a collision; training
     cannot import the robot agent, so its copy of the margin is pinned here."""
-    from robot_agent.agent import ShieldSettings
-    from training.presets import SHIELD_STOP_MARGIN, preset
-
     assert ShieldSettings().stop_margin == SHIELD_STOP_MARGIN
     assert SafetyShield(FOOTPRINT, LIMITS).stop_margin == SHIELD_STOP_MARGIN
     assert preset("edge-cpu-margin").env.collision_margin == SHIELD_STOP_MARGIN
