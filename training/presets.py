@@ -172,7 +172,8 @@ def _edge_cpu_gap() -> TrainConfig:
 def _edge_cpu_escape() -> TrainConfig:
     """edge-cpu with the teacher that, where a pedestrian's walk comes over the robot,
     stands or backs off instead of driving on: on 500 held-out moving-obstacle episodes
-    (eval seed 2) 11 collisions -> 1 (docs/results.md). Not trained yet."""
+    (eval seed 2) 11 collisions -> 1. Trained as run v11: the student was less safe than
+    edge-cpu's v8 on validation episodes (docs/results.md)."""
     cfg = _edge_cpu()
     return replace(cfg, expert=cfg.expert.model_copy(update={"escape": True}))
 
