@@ -48,8 +48,10 @@ def test_policies_of_other_runs_or_networks_are_refused(tmp_path):
         average_policies([tmp_path / "a.pt", tmp_path / "seed1.pt"])
     gapped = {"config": {"env": {"dt": 0.2, "frame_gap": 3}}}
     saved_policy(tmp_path / "gap.pt", 4, episodes=200, **gapped)
-    with pytest.raises(ValueError, match="stacked otherwise"):
-        average_policies([tmp_path / "a.pt", tmp_path / "gap.pt"])
+    saved_policy(tmp_path / "two.pt", 5, episodes=200, frame_stack=2)
+    for other in ("gap.pt", "two.pt"):
+        with pytest.raises(ValueError, match="stacked otherwise"):
+            average_policies([tmp_path / "a.pt", tmp_path / other])
     with pytest.raises(ValueError, match="another network"):
         average_policies([tmp_path / "a.pt", tmp_path / "wide.pt"])
     with pytest.raises(ValueError, match="at least two"):

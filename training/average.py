@@ -17,8 +17,9 @@ import torch
 
 from services.inference.policy import stacking
 
-# What must be equal for two checkpoints to count as the same run's.
-SAME_RUN_META = ("seed", "algo", "obs", "state", "frame_stack")
+# What must be equal for two checkpoints to count as the same run's (the
+# stacked states are compared through `stacking`, which fills in the defaults).
+SAME_RUN_META = ("seed", "algo", "obs", "state")
 
 
 def average_policies(paths: Sequence[Path]) -> dict:
