@@ -16,6 +16,7 @@ import torch
 from services.inference.policy import NetworkConfig, SACPolicy, policy_blob
 from training.agent import AgentConfig, SACAgent
 from training.augment import random_shift
+from training.env import PolarNavEnv
 from training.evaluate import env_params_for, policy_actor, run_episodes, wilson_interval
 from training.presets import preset
 from training.replay import NStepAccumulator, ReplayBuffer
@@ -121,6 +122,16 @@ def test_wilson_interval_known_values():
     lo, hi = wilson_interval(99, 100)
     assert lo == pytest.approx(0.9455, abs=1e-3) and hi == pytest.approx(0.9982, abs=1e-3)
     assert wilson_interval(0, 10)[0] == 0.0
+
+
+def test_each_episode_reports_how_far_from_the_waypoint_it_ended():
+    params = env_params_for(None).model_copy(update={"timeout_slack": 1, "timeout_factor": 0.1})
+    results = run_episodes(lambda envs, obs: np.zeros((len(obs), 2)), 3, 5, params, num_envs=2)
+    env = PolarNavEnv(params)
+    for r in results:
+        _, start = env.reset(seed=5, options={"index": r["index"]})
+        assert r["outcome"] == "timeout"  # standing still: it ends where it started
+        assert r["end_distance"] == pytest.approx(start["distance"])
 
 
 def _tiny_config(episodes, **kw):

@@ -90,6 +90,9 @@ def run_episodes(
                         "outcome": info["outcome"],
                         "return": returns[i],
                         "steps": env.steps,
+                        # how far from the waypoint it ended: a collision at 0.2 m
+                        # is one in the step that would have reached it
+                        "end_distance": info["distance"],
                     }
                 )
                 returns[i] = 0.0
