@@ -90,8 +90,7 @@ def run_episodes(
                         "outcome": info["outcome"],
                         "return": returns[i],
                         "steps": env.steps,
-                        # how far from the waypoint it ended: a collision at 0.2 m
-                        # is one in the step that would have reached it
+                        # tells a collision at the waypoint from one on the way there
                         "end_distance": info["distance"],
                     }
                 )
