@@ -164,7 +164,9 @@ def _edge_cpu_gap() -> TrainConfig:
     """edge-cpu, its two stacked states 0.6 s apart instead of 0.2 s. v8's four pedestrian
     collisions in 1,000 report episodes were all crossing pedestrians it drove into at full
     speed (standing still, none is hit): a pedestrian crossing at 0.5 m/s moves under one
-    5.6-degree angle row in 0.2 s at 1.5 m, two to three rows in 0.6 s."""
+    5.6-degree angle row in 0.2 s at 1.5 m, two to three rows in 0.6 s. Trained as runs
+    v10 and v13 (training seeds 0 and 1): neither beat v8 on validation episodes, and the
+    two differed as much as the gap and the plain recipe did (docs/results.md)."""
     cfg = _edge_cpu()
     return replace(cfg, env=cfg.env.model_copy(update={"frame_gap": 3}))
 
