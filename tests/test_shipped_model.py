@@ -3,17 +3,30 @@ report says it scores (models/sacplanner-drq.eval.json, made by `sacplanner eval
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from sacplanner.cli import main
 from services.inference.planners.sac import DEFAULT_POLICY
 from services.inference.policy import SACPolicy
 from training.evaluate import env_params_for, policy_actor, run_episodes, wilson_interval
+from training.model_card import eval_table
 
 REPORT = DEFAULT_POLICY.with_suffix(".eval.json")
+CARD = DEFAULT_POLICY.with_suffix(".md")
+
+
+def test_the_report_and_the_card_are_of_the_shipped_weights():
+    # A replaced model with the old report beside it went unnoticed once (v7's report
+    # stayed beside v8): the report names the weights it evaluated, the card its table.
+    report = json.loads(Path(REPORT).read_text())
+    assert report["policy_sha256"] == hashlib.sha256(DEFAULT_POLICY.read_bytes()).hexdigest()
+    assert report["seed"] == 0 and report["overall"]["episodes"] == 1000
+    assert eval_table(report) in CARD.read_text()
 
 
 def test_shipped_policy_loads_and_acts_on_a_batch():
@@ -40,3 +53,12 @@ def test_shipped_policy_scores_what_its_report_says_on_fresh_held_out_episodes()
     assert lo <= claimed["ci95"][1] and hi >= claimed["ci95"][0], (
         f"{successes}/100 here against {claimed['rate']:.3f} reported"
     )
+
+
+def test_eval_names_the_checkpoint_it_scored(tmp_path):
+    out = tmp_path / "eval.json"
+    args = ["eval", "--policy", str(DEFAULT_POLICY), "--episodes", "6", "--envs", "3"]
+    assert main([*args, "--seed", "2", "--json", str(out)]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["policy_sha256"] == hashlib.sha256(DEFAULT_POLICY.read_bytes()).hexdigest()
+    assert rep["overall"]["episodes"] == len(rep["episodes_detail"]) == 6

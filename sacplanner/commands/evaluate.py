@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 from pathlib import Path
 
@@ -88,6 +89,9 @@ def run(args) -> int:
             lambda n: bar.update(task, completed=n),
         )
     rep = report(results, args.seed) | {"policy": name}
+    if args.policy is not None:
+        # Names the weights evaluated, so a report left beside a replaced model is caught.
+        rep["policy_sha256"] = hashlib.sha256(args.policy.read_bytes()).hexdigest()
     print_report(rep, f"{name}: {args.episodes} held-out episodes (eval split, seed {args.seed})")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
