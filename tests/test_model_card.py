@@ -39,3 +39,13 @@ def test_a_run_without_a_recorded_preset_takes_it_from_the_command(tmp_path):
     text = _card(tmp_path, {"frame_stack": 1, "config": {}}, "sacplanner train --preset paper")
     assert "| preset | paper (" in text
     assert "one state per step" in text
+
+
+def test_the_card_names_the_machines_the_run_trained_on(tmp_path):
+    amx = {"cpu": "Xeon", "cpus": 2, "torch_threads": 2, "device": "cpu", "torch": "2.13.0"}
+    amx |= {"conv_precision": "bf16", "channels_last": True}
+    meta = {"frame_stack": 1, "config": {}, "machines": [{"cpu": "not recorded"}, amx]}
+    text = _card(tmp_path, meta, "sacplanner train --preset edge-cpu")
+    row = "| machine | not recorded; then Xeon (2 CPUs, 2 torch threads, cpu; bf16 "
+    assert row + "convolutions, channels-last; torch 2.13.0) |" in text
+    assert "| machine | not recorded |" in _card(tmp_path, {"config": {}}, "sacplanner train")

@@ -49,6 +49,7 @@ def test_shipped_policy_scores_what_its_report_says_on_fresh_held_out_episodes()
         policy_actor(policy), 100, seed=2, params=env_params_for(policy.meta), num_envs=10
     )
     successes = sum(r["outcome"] == "goal" for r in results)
+    assert successes >= 95, f"{successes}/100 held-out successes"
     lo, hi = wilson_interval(successes, len(results))
     assert lo <= claimed["ci95"][1] and hi >= claimed["ci95"][0], (
         f"{successes}/100 here against {claimed['rate']:.3f} reported"

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 
+from common.host import cpu_model
 from services.inference.policy import NetworkConfig, SACPolicy, policy_blob
 from training.agent import AgentConfig, SACAgent
 from training.augment import random_shift
@@ -232,6 +233,28 @@ def test_killed_run_resumes_at_its_checkpoint(tmp_path):
     assert final["episodes"] == 24
     assert final["agent"]["updates"] >= state["agent"]["updates"]
     assert final["env_steps"] > state["env_steps"]
+
+
+@pytest.mark.timeout(300)
+def test_a_run_records_each_machine_it_trained_on(tmp_path):
+    # Random episodes only: what is recorded does not need learning.
+    cfg = _tiny_config(4, demo_episodes=0, bc_pretrain_updates=0, random_episodes=8)
+    first = Trainer(cfg, tmp_path / "run", seed=1)
+    first.run()
+    (here,) = SACPolicy.load(tmp_path / "run" / "policy.pt", "cpu").meta["machines"]
+    assert here["cpu"] == cpu_model() and here["torch"] == torch.__version__
+    assert here["conv_precision"] == ("bf16" if first.agent.bf16 else "fp32")
+    resumed = Trainer(replace(cfg, episodes=6), tmp_path / "run", seed=1)
+    resumed.run(resume=True)
+    assert resumed.meta()["machines"] == [here]  # the same machine is listed once
+    # The checkpoint as another host would have left it: this machine comes after it.
+    ckpt = torch.load(resumed.ckpt_path, weights_only=False)
+    ckpt["machines"] = [here | {"cpu": "another CPU", "conv_precision": "bf16"}]
+    torch.save(ckpt, resumed.ckpt_path)
+    moved = Trainer(replace(cfg, episodes=8), tmp_path / "run", seed=1)
+    moved.run(resume=True)
+    machines = SACPolicy.load(tmp_path / "run" / "policy.pt", "cpu").meta["machines"]
+    assert [m["cpu"] for m in machines] == ["another CPU", cpu_model()]
 
 
 def test_a_buffer_of_some_fields_stores_and_samples_only_those(tmp_path):

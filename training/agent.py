@@ -25,6 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from common.host import cpu_flags
 from services.inference.policy import Actor, Encoder, NetworkConfig, PolicyNetwork, mlp
 from training.augment import random_shift
 
@@ -90,12 +91,7 @@ def bf16_supported(device: torch.device) -> bool:
     """bf16 pays only with hardware for it: AVX-512 BF16 / AMX on x86, or a CUDA GPU."""
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
-    try:
-        with open("/proc/cpuinfo") as f:
-            flags = f.read()
-    except OSError:
-        return False
-    return "avx512_bf16" in flags or "amx_bf16" in flags
+    return bool(cpu_flags() & {"avx512_bf16", "amx_bf16"})
 
 
 class Critic(nn.Module):

@@ -3,12 +3,9 @@
 from __future__ import annotations
 
 import json
-import platform
 import shlex
 import shutil
 from pathlib import Path
-
-import torch
 
 from services.inference.policy import SACPolicy, stacking
 
@@ -21,6 +18,16 @@ def _row(name: str, r: dict) -> str:
         lo, hi = r[k]["ci95"]
         cells.append(f"{100 * r[k]['rate']:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]")
     return f"| {name} | {r['episodes']} | " + " | ".join(cells) + " |"
+
+
+def _machine(m: dict) -> str:
+    if "cpus" not in m:  # a run resumed from a checkpoint that did not record it
+        return m.get("cpu", "not recorded")
+    layout = ", channels-last" if m.get("channels_last") else ""
+    return (
+        f"{m['cpu']} ({m['cpus']} CPUs, {m['torch_threads']} torch threads, {m['device']}; "
+        f"{m['conv_precision']} convolutions{layout}; torch {m['torch']})"
+    )
 
 
 def eval_table(rep: dict) -> str:
@@ -90,7 +97,7 @@ def write_model_card(
     state = meta.get("state", {})
     weights = cfg.get("env", {}).get("generator", {}).get("family_weights", {})
     mix = ", ".join(f"{k} {v:g}" for k, v in weights.items())
-    machine = f"{platform.machine()}, {torch.get_num_threads()} torch threads, CPU only"
+    machine = "; then ".join(map(_machine, meta.get("machines", []))) or "not recorded"
     eval_cmd = (
         f"sacplanner eval --policy {policy_path.as_posix()} "
         f"--episodes {rep['overall']['episodes']} --seed {rep['seed']}"

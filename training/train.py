@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from common.host import cpu_model
 from services.inference.policy import policy_blob
 from training.agent import SACAgent
 from training.demos import Expert
@@ -53,6 +54,19 @@ def atomic_save(obj, path: Path) -> None:
     os.replace(tmp, path)
 
 
+def training_machine(agent: SACAgent, device: torch.device) -> dict:
+    """Where a run (or a resumed part of it) trained, and in which precision."""
+    return {
+        "cpu": cpu_model(),
+        "cpus": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
+        "conv_precision": "bf16" if agent.bf16 else "fp32",
+        "channels_last": agent.channels_last,
+    }
+
+
 class Trainer:
     def __init__(self, cfg: TrainConfig, out: Path, seed: int, device: str = "cpu", progress=None):
         self.cfg, self.out, self.seed = cfg, Path(out), int(seed)
@@ -61,6 +75,7 @@ class Trainer:
             torch.set_num_threads(cfg.threads)
         self.out.mkdir(parents=True, exist_ok=True)
         self.agent = SACAgent(cfg.agent, self.device, seed)
+        self.machines = [training_machine(self.agent, self.device)]
         self.envs = [PolarNavEnv(cfg.env) for _ in range(cfg.num_envs)]
         shape = self.envs[0].observation_space.shape
         self.replay = ReplayBuffer(cfg.capacity, shape, self.out / "replay")
@@ -119,6 +134,7 @@ class Trainer:
             "env_index": [env._index for env in self.envs],
             "torch_rng": torch.get_rng_state(),
             "csv_rows": self._csv_rows,
+            "machines": self.machines,
         }
         atomic_save(state, self.ckpt_path)
         served = policy_blob(self.agent.policy_network(), self.meta())
@@ -145,6 +161,11 @@ class Trainer:
         self.rng.bit_generator.state = pickle.loads(state["rng"])
         torch.set_rng_state(state["torch_rng"])
         self._truncate_csv(state["csv_rows"])
+        # A run resumed elsewhere lists each machine it trained on, in order.
+        here = self.machines[-1]
+        self.machines = state.get("machines", [{"cpu": "not recorded"}])
+        if self.machines[-1] != here:
+            self.machines.append(here)
         self._start_envs(state["env_index"])
         return True
 
@@ -159,6 +180,7 @@ class Trainer:
             "obs": self.cfg.env.obs,
             "state": self.cfg.env.state.model_dump(),
             "frame_stack": self.cfg.env.frame_stack,
+            "machines": self.machines,
             "config": _jsonable(asdict(self.cfg)),
         }
 

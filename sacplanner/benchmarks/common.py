@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.host import cpu_model
+
 
 def single_thread(torch: bool = False) -> None:
     """Pin OpenCV (and torch, when asked or already loaded) to one thread: the figures
@@ -56,6 +58,7 @@ def machine() -> dict[str, object]:
         "numpy": np.__version__,
         "opencv": cv2.__version__,
         "platform": platform.platform(),
+        "cpu": cpu_model(),
         "cpus": os.cpu_count(),
         "load_avg_1m": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None,
     }

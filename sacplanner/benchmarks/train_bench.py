@@ -28,11 +28,11 @@ def _batch(shape, b, torch):
 def run(args) -> dict:
     import time
     from dataclasses import replace
-    from pathlib import Path
 
     import numpy as np
     import torch
 
+    from common.host import cpu_flags
     from training.agent import SACAgent
     from training.env import PolarNavEnv
     from training.presets import preset
@@ -40,7 +40,7 @@ def run(args) -> dict:
     torch.set_num_threads(args.threads)
     figures: dict = {
         "torch_threads": args.threads,
-        "amx_bf16": "amx_bf16" in Path("/proc/cpuinfo").read_text(),
+        "amx_bf16": "amx_bf16" in cpu_flags(),
     }
     for name in args.presets.split(","):
         cfg = preset(name)
