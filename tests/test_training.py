@@ -18,7 +18,13 @@ from services.inference.policy import NetworkConfig, SACPolicy, policy_blob
 from training.agent import AgentConfig, SACAgent
 from training.augment import random_shift
 from training.env import PolarNavEnv
-from training.evaluate import env_params_for, policy_actor, run_episodes, wilson_interval
+from training.evaluate import (
+    env_params_for,
+    policy_actor,
+    run_episodes,
+    shielded_actor,
+    wilson_interval,
+)
 from training.presets import preset
 from training.replay import NStepAccumulator, ReplayBuffer
 from training.train import Trainer
@@ -133,6 +139,16 @@ def test_each_episode_reports_how_far_from_the_waypoint_it_ended():
         _, start = env.reset(seed=5, options={"index": r["index"]})
         assert r["outcome"] == "timeout"  # standing still: it ends where it started
         assert r["end_distance"] == pytest.approx(start["distance"])
+
+
+def test_behind_the_shield_driving_straight_at_a_wall_stops_short_of_it():
+    params = env_params_for(None).model_copy(update={"family": "tight_turn"})
+    straight = lambda envs, obs: np.tile([0.5, 0.0], (len(envs), 1))  # noqa: E731
+    bare = run_episodes(straight, 4, seed=3, params=params, num_envs=2)
+    shielded = run_episodes(shielded_actor(straight), 4, seed=3, params=params, num_envs=2)
+    assert [r["outcome"] for r in bare] == ["collision"] * 4
+    assert [r["outcome"] for r in shielded] == ["timeout"] * 4  # stopped, never touching
+    assert all(s["steps"] > b["steps"] for s, b in zip(shielded, bare, strict=True))
 
 
 def _tiny_config(episodes, **kw):

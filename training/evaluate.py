@@ -123,6 +123,38 @@ def policy_actor(policy) -> Callable:
     return lambda envs, obs: policy.act(obs)
 
 
+def shielded_actor(actor: Callable) -> Callable:
+    """``actor`` behind the robot agent's on-board safety shield, as a deployed robot drives
+    it: each command is filtered against the scan of the state it answers."""
+    from common.messages import LaserScan
+    from robot_agent.shield import SafetyShield
+
+    shields: dict[int, SafetyShield] = {}
+
+    def act(envs: list[PolarNavEnv], obs: np.ndarray) -> np.ndarray:
+        actions = np.array(actor(envs, obs), dtype=np.float64)
+        for i, env in enumerate(envs):
+            if id(env) not in shields:
+                shields[id(env)] = SafetyShield(env.episode.world.footprint, env.params.limits)
+            lp = env.lidar.params
+            scan = LaserScan(
+                robot_id="eval",
+                seq=env.steps,
+                stamp=env.steps * env.params.dt,
+                angle_min=lp.angle_min,
+                angle_max=lp.angle_max,
+                angle_increment=lp.angle_increment,
+                range_min=lp.range_min,
+                range_max=lp.range_max,
+                ranges=env.last_ranges,
+            )
+            shields[id(env)].set_scan(scan)  # taken where the robot stands: no motion to undo
+            actions[i, 0], actions[i, 1], _ = shields[id(env)].filter(*actions[i])
+        return actions
+
+    return act
+
+
 def planner_actor(planner) -> Callable:
     from training.demos import expert_action
 

@@ -35,6 +35,11 @@ def register(sub) -> None:
     p.add_argument("--family", default=None, help="one scenario family only")
     p.add_argument("--envs", type=int, default=8, help="environments in lock-step")
     p.add_argument("--json", type=Path, default=None, help="write the report here")
+    p.add_argument(
+        "--shield",
+        action="store_true",
+        help="behind the robot agent's safety shield, as deployed (not the policy's own score)",
+    )
     p.add_argument("--device", default="auto")
     p.set_defaults(func=run)
 
@@ -74,9 +79,11 @@ def print_report(rep: dict, title: str) -> None:
 
 
 def run(args) -> int:
-    from training.evaluate import report, run_episodes
+    from training.evaluate import report, run_episodes, shielded_actor
 
     act, params, name = _actor(args)
+    if args.shield:
+        act, name = shielded_actor(act), f"{name} + shield"
     with Progress(transient=True) as bar:
         task = bar.add_task("eval", total=args.episodes)
         results = run_episodes(
@@ -88,7 +95,7 @@ def run(args) -> int:
             args.family,
             lambda n: bar.update(task, completed=n),
         )
-    rep = report(results, args.seed) | {"policy": name}
+    rep = report(results, args.seed) | {"policy": name, "shield": args.shield}
     if args.policy is not None:
         # Names the weights evaluated, so a report left beside a replaced model is caught.
         rep["policy_sha256"] = hashlib.sha256(args.policy.read_bytes()).hexdigest()
