@@ -134,8 +134,11 @@ def shielded_actor(actor: Callable) -> Callable:
     def act(envs: list[PolarNavEnv], obs: np.ndarray) -> np.ndarray:
         actions = np.array(actor(envs, obs), dtype=np.float64)
         for i, env in enumerate(envs):
-            if id(env) not in shields:
-                shields[id(env)] = SafetyShield(env.episode.world.footprint, env.params.limits)
+            shield = shields.get(id(env))
+            if shield is None:
+                shield = shields[id(env)] = SafetyShield(
+                    env.episode.world.footprint, env.params.limits
+                )
             lp = env.lidar.params
             scan = LaserScan(
                 robot_id="eval",
@@ -148,8 +151,8 @@ def shielded_actor(actor: Callable) -> Callable:
                 range_max=lp.range_max,
                 ranges=env.last_ranges,
             )
-            shields[id(env)].set_scan(scan)  # taken where the robot stands: no motion to undo
-            actions[i, 0], actions[i, 1], _ = shields[id(env)].filter(*actions[i])
+            shield.set_scan(scan)  # taken where the robot stands: no motion to undo
+            actions[i, 0], actions[i, 1], _ = shield.filter(*actions[i])
         return actions
 
     return act
