@@ -397,6 +397,10 @@ class RobotAgent:
                 self._services_alive.add(key)
             else:
                 self._services_alive.discard(key)
+        # The control step judges the session: at once, not at the next tick. A service
+        # seen only after the first step would otherwise leave every command until that
+        # tick dropped as session_lost; one gone would leave the held command driving.
+        self._wake.set()
 
     # -- control ---------------------------------------------------------------------------
     def _control_loop(self) -> None:

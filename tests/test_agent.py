@@ -45,20 +45,25 @@ def deadline(seconds: float = WAIT_S) -> float:
 class Edge:
     """A Zenoh router standing in for the edge, with an inference service alive on it."""
 
-    def __init__(self, endpoint: str):
+    def __init__(self, endpoint: str, serving: bool = True):
         self.endpoint = endpoint
         self._exit = ExitStack()
         self.session = self._exit.enter_context(
             open_session(ZenohSettings(mode="router", listen=[endpoint]))
         )
-        # Kept: a liveliness token is undeclared when its Python object goes.
-        self.token = self.session.liveliness().declare_token(
-            keys.service_alive_key("inference", "test")
-        )
+        self.token = None
+        if serving:
+            self.start_serving()
         self.statuses: queue.Queue[Status] = queue.Queue()
         self.session.declare_subscriber(
             keys.robot_key("r1", keys.Topic.STATUS),
             lambda sample: self.statuses.put(decode(sample.payload, Status)),
+        )
+
+    def start_serving(self) -> None:
+        # Kept: a liveliness token is undeclared when its Python object goes.
+        self.token = self.session.liveliness().declare_token(
+            keys.service_alive_key("inference", "test")
         )
 
     def wait_status(self, state: str) -> bool:
@@ -260,6 +265,31 @@ def test_losing_the_edge_stops_the_robot_until_it_is_back_and_commands_flow(rig)
         stack.callback(back.close)
         assert wait_until(lambda: moving(robot), deadline())
         assert agent.state == "driving"
+
+
+def test_the_inference_service_coming_and_going_is_heard_between_control_ticks():
+    # A control loop that ticks once in 100 s: only events wake it. The agent starts
+    # before the edge serves (as a robot whose scans race the service's token).
+    endpoint = loopback_endpoint()
+    slow = {"control_hz": 0.01, "status_hz": 0.01, "goal_period_s": 3600.0, "command_timeout": 60.0}
+    with ExitStack() as stack:
+        edge = Edge(endpoint, serving=False)
+        stack.callback(edge.close)
+        sim = stack.enter_context(SimWorld.from_scenario("open", robots=1))
+        robot = sim.robot("r1")
+        settings = agent_settings(endpoint).model_copy(update=slow)
+        agent = stack.enter_context(RobotAgent("r1", robot, settings))
+        assert wait_until(lambda: agent.state == "stopped_session", deadline())
+        responder = EchoResponder(endpoint)
+        stack.callback(responder.close)
+        assert wait_until(lambda: agent.metrics.dropped["session_lost"] >= 2, deadline())
+        assert stopped(robot)
+        edge.start_serving()  # heard at once: the commands that follow drive the robot
+        assert wait_until(lambda: moving(robot), deadline())
+        responder.close()  # the robot holds its last command (60 s) ...
+        edge.token.undeclare()  # ... until the service goes: it stops without a tick
+        assert wait_until(lambda: stopped(robot), deadline(1.0))
+        assert agent.state == "stopped_session"
 
 
 def test_ros2_driver_without_ros2_installed_fails_with_the_install_hint(capsys, monkeypatch):
