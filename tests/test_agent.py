@@ -43,7 +43,8 @@ def deadline(seconds: float = WAIT_S) -> float:
 
 
 class Edge:
-    """A Zenoh router standing in for the edge, with an inference service alive on it."""
+    """A Zenoh router standing in for the edge, with an inference service alive on it
+    (from the start, or once `start_serving` is called)."""
 
     def __init__(self, endpoint: str, serving: bool = True):
         self.endpoint = endpoint
