@@ -8,6 +8,8 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, Field
 
+from common.messages import LaserScan
+
 
 class LidarParams(BaseModel):
     beams: int = Field(360, ge=8, description="Beams per scan.")
@@ -29,6 +31,20 @@ class LidarParams(BaseModel):
     @property
     def angle_max(self) -> float:
         return self.angle_min + self.angle_increment * (self.beams - 1)
+
+    def message(self, robot_id: str, seq: int, stamp: float, ranges: np.ndarray) -> LaserScan:
+        """A LaserScan of this LiDAR's ranges, as a robot would send it (sensor at the centre)."""
+        return LaserScan(
+            robot_id=robot_id,
+            seq=seq,
+            stamp=stamp,
+            angle_min=self.angle_min,
+            angle_max=self.angle_max,
+            angle_increment=self.angle_increment,
+            range_min=self.range_min,
+            range_max=self.range_max,
+            ranges=ranges,
+        )
 
 
 class Lidar:

@@ -131,21 +131,11 @@ class ClosedLoop:
         self._pristine = self.world.grid.data.copy()  # to remove a hit unexpected obstacle
 
     def _messages(self, seq: int, t: float, occ: np.ndarray) -> tuple[LaserScan, Odometry]:
-        r, lp = self.robot, self.lidar.params
+        r = self.robot
         ranges = self.lidar.cast(
             occ, self.world.resolution, self.world.origin, r.x, r.y, r.yaw, self.rng
         )
-        scan = LaserScan(
-            robot_id=ROBOT_ID,
-            seq=seq,
-            stamp=t,
-            angle_min=lp.angle_min,
-            angle_max=lp.angle_max,
-            angle_increment=lp.angle_increment,
-            range_min=lp.range_min,
-            range_max=lp.range_max,
-            ranges=ranges,
-        )
+        scan = self.lidar.params.message(ROBOT_ID, seq, t, ranges)
         odom = Odometry(robot_id=ROBOT_ID, seq=seq, stamp=t, x=r.x, y=r.y, yaw=r.yaw, v=r.v, w=r.w)
         return scan, odom
 

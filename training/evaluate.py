@@ -126,7 +126,6 @@ def policy_actor(policy) -> Callable:
 def shielded_actor(actor: Callable) -> Callable:
     """``actor`` behind the robot agent's on-board safety shield, as a deployed robot drives
     it: each command is filtered against the scan of the state it answers."""
-    from common.messages import LaserScan
     from robot_agent.shield import SafetyShield
 
     shields: dict[int, SafetyShield] = {}
@@ -139,18 +138,8 @@ def shielded_actor(actor: Callable) -> Callable:
                 shield = shields[id(env)] = SafetyShield(
                     env.episode.world.footprint, env.params.limits
                 )
-            lp = env.lidar.params
-            scan = LaserScan(
-                robot_id="eval",
-                seq=env.steps,
-                stamp=env.steps * env.params.dt,
-                angle_min=lp.angle_min,
-                angle_max=lp.angle_max,
-                angle_increment=lp.angle_increment,
-                range_min=lp.range_min,
-                range_max=lp.range_max,
-                ranges=env.last_ranges,
-            )
+            stamp = env.steps * env.params.dt
+            scan = env.lidar.params.message("eval", env.steps, stamp, env.last_ranges)
             shield.set_scan(scan)  # taken where the robot stands: no motion to undo
             actions[i, 0], actions[i, 1], _ = shield.filter(*actions[i])
         return actions
