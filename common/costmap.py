@@ -17,6 +17,7 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from common.grid import OccupancyGrid, crop_window
+from common.robot import DEFAULT_ROBOT, Footprint
 
 FREE = 0
 MAX_INFLATED = 252
@@ -31,8 +32,12 @@ class CostmapParams(BaseModel):
     width_m: float = Field(8.0, gt=0, description="Rolling window width (paper: 8 m).")
     height_m: float = Field(8.0, gt=0, description="Rolling window height (paper: 8 m).")
     resolution: float = Field(0.05, gt=0, description="Cell size, m.")
-    footprint_length: float = Field(0.42, gt=0, description="Robot length along x, m (Jackal).")
-    footprint_width: float = Field(0.33, gt=0, description="Robot width along y, m (Jackal).")
+    footprint_length: float = Field(
+        DEFAULT_ROBOT.footprint.length, gt=0, description="Robot length along x, m."
+    )
+    footprint_width: float = Field(
+        DEFAULT_ROBOT.footprint.width, gt=0, description="Robot width along y, m."
+    )
     inflation_radius: float = Field(0.5, ge=0, description="Inflation radius, m (paper: 0.5).")
     cost_scaling_factor: float = Field(
         0.5, ge=0, description="k in 252*exp(-k*(d-r_inscribed)), 1/m (paper: 0.5)."
@@ -43,12 +48,16 @@ class CostmapParams(BaseModel):
     track_unknown_space: bool = Field(False, description="Unseen obstacle-layer cells are 255.")
 
     @property
+    def footprint(self) -> Footprint:
+        return Footprint(length=self.footprint_length, width=self.footprint_width)
+
+    @property
     def inscribed_radius(self) -> float:
-        return 0.5 * min(self.footprint_length, self.footprint_width)
+        return self.footprint.inscribed_radius
 
     @property
     def circumscribed_radius(self) -> float:
-        return 0.5 * math.hypot(self.footprint_length, self.footprint_width)
+        return self.footprint.circumscribed_radius
 
     @property
     def shape(self) -> tuple[int, int]:

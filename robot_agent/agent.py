@@ -46,12 +46,11 @@ from common.messages import (
     StatusState,
     VelocityCommand,
 )
+from common.robot import GOAL_TOLERANCE_M, RobotModel
 from common.transport import is_connected, open_session_retrying
 from robot_agent.drivers.base import Driver, GoalPose, SensorFrame
 from robot_agent.shield import SafetyShield
 from robot_agent.watchdog import DEFAULT_COMMAND_TIMEOUT, DEFAULT_MAX_COMMAND_AGE, LatencyWatchdog
-from sim.kinematics import DriveLimits
-from sim.world import Footprint
 
 log = logging.getLogger(__name__)
 
@@ -117,7 +116,9 @@ class AgentSettings(SacpSettings):
         1.0, gt=0, description="Goal and planner choice are re-sent this often, s."
     )
     goal_tolerance: float = Field(
-        0.3, gt=0, description="Status says goal_reached within this distance, m."
+        GOAL_TOLERANCE_M,
+        gt=0,
+        description="Status says goal_reached within this distance, m.",
     )
     planner: Planner | None = Field(
         None, description="Local planner to ask the edge for (None: the edge's default)."
@@ -132,9 +133,10 @@ class AgentSettings(SacpSettings):
         "(None: a Zenoh link is enough).",
     )
     connect_timeout_s: float = Field(30.0, gt=0, description="Wait this long for the edge, s.")
-    footprint_length: float = Field(0.42, gt=0, description="Robot length along x, m (Jackal).")
-    footprint_width: float = Field(0.33, gt=0, description="Robot width along y, m (Jackal).")
-    limits: DriveLimits = Field(default_factory=DriveLimits)
+    robot: RobotModel = Field(
+        default_factory=RobotModel,
+        description="Footprint, drive limits and LiDAR (SACP_ROBOT__LIMITS__V_MAX=...).",
+    )
     shield: ShieldSettings = Field(default_factory=ShieldSettings)
     zenoh: AgentZenohSettings = Field(default_factory=AgentZenohSettings)
 
@@ -190,11 +192,11 @@ class RobotAgent:
         self.driver = driver
         self.settings = s = settings or AgentSettings()
         self.metrics = AgentMetrics()
-        self.watchdog = LatencyWatchdog(s.command_timeout, s.max_command_age, s.limits)
+        self.watchdog = LatencyWatchdog(s.command_timeout, s.max_command_age, s.robot.limits)
         self.shield = (
             SafetyShield(
-                Footprint(s.footprint_length, s.footprint_width),
-                s.limits,
+                s.robot.footprint,
+                s.robot.limits,
                 s.shield.horizon_s,
                 s.shield.slow_margin,
                 s.shield.stop_margin,

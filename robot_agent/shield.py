@@ -43,8 +43,7 @@ import numpy as np
 
 from common.geometry import to_robot_frame, to_world_frame
 from common.messages import LaserScan
-from sim.kinematics import DriveLimits
-from sim.world import Footprint
+from common.robot import DriveLimits, Footprint
 
 ShieldState = Literal["clear", "shield_slow", "shield_stop"]
 Pose = tuple[float, float, float]

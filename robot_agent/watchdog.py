@@ -29,7 +29,7 @@ from enum import StrEnum
 from typing import Literal
 
 from common.messages import VelocityCommand
-from sim.kinematics import DriveLimits
+from common.robot import DriveLimits
 
 DEFAULT_COMMAND_TIMEOUT = 0.24
 DEFAULT_MAX_COMMAND_AGE = 0.15

@@ -34,13 +34,14 @@ from pathlib import Path
 from typing import Any, ClassVar, Generic, Self, TypeVar
 
 import zenoh
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, model_validator
 
 from common import keys
 from common.codec import MessageError, decode, encode
 from common.config import SacpSettings, ZenohSettings
 from common.costmap import CostmapParams
 from common.keys import Topic
+from common.robot import RobotModel
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +68,10 @@ class ServiceSettings(SacpSettings):
         default_factory=ZenohSettings,
         description="How the service joins Zenoh (SACP_ZENOH__MODE, __LISTEN, __CONNECT, ...).",
     )
+    robot: RobotModel = Field(
+        default_factory=RobotModel,
+        description="The robot served: footprint, drive limits, LiDAR (SACP_ROBOT__...).",
+    )
     instance: str = Field(
         default_factory=default_instance,
         pattern=keys.ROBOT_ID_PATTERN,
@@ -88,9 +93,23 @@ class MapSettings(ServiceSettings):
     )
     costmap: CostmapParams = Field(
         default_factory=CostmapParams,
-        description="Local costmap (footprint, inflation, window); the global planner inflates "
-        "with the same parameters so both agree on clearance.",
+        description="Local costmap (inflation, window; the footprint is the robot's); the "
+        "global planner inflates with the same parameters so both agree on clearance.",
     )
+
+    @model_validator(mode="after")
+    def _costmap_footprint_is_the_robots(self) -> Self:
+        fp = self.robot.footprint
+        given = self.costmap.model_fields_set & {"footprint_length", "footprint_width"}
+        if given and self.costmap.footprint != fp:
+            raise ValueError(
+                "the footprint is set once, as robot.footprint (SACP_ROBOT__FOOTPRINT__LENGTH, "
+                f"__WIDTH), not as costmap.{sorted(given)[0]}"
+            )
+        self.costmap = self.costmap.model_copy(
+            update={"footprint_length": fp.length, "footprint_width": fp.width}
+        )
+        return self
 
 
 @dataclass(frozen=True)

@@ -45,7 +45,7 @@ def _waypoint_stage(settings: EdgeSettings, static_map: OccupancyGrid | None) ->
 
 def _inference_stage(settings: EdgeSettings, _static_map: OccupancyGrid | None) -> InferenceStage:
     planners = {
-        name: make_planner(name, settings.policy_path, settings.limits)
+        name: make_planner(name, settings.policy_path, settings.robot)
         for name in settings.planner_names()
     }
     return InferenceStage(planners, settings.planner)

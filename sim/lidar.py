@@ -6,45 +6,8 @@ import math
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, Field
 
-from common.messages import LaserScan
-
-
-class LidarParams(BaseModel):
-    beams: int = Field(360, ge=8, description="Beams per scan.")
-    fov: float = Field(2 * math.pi, gt=0, le=2 * math.pi, description="Field of view, rad.")
-    range_min: float = Field(0.05, ge=0, description="Minimum range, m.")
-    range_max: float = Field(8.0, gt=0, description="Maximum range, m; no return reads inf.")
-    rate_hz: float = Field(5.0, gt=0, description="Scan rate (paper: 5 Hz).")
-    range_noise_std: float = Field(0.0, ge=0, description="Gaussian range noise, m.")
-
-    @property
-    def angle_min(self) -> float:
-        return -math.pi if self.fov >= 2 * math.pi - 1e-9 else -self.fov / 2
-
-    @property
-    def angle_increment(self) -> float:
-        full = self.fov >= 2 * math.pi - 1e-9
-        return self.fov / self.beams if full else self.fov / (self.beams - 1)
-
-    @property
-    def angle_max(self) -> float:
-        return self.angle_min + self.angle_increment * (self.beams - 1)
-
-    def message(self, robot_id: str, seq: int, stamp: float, ranges: np.ndarray) -> LaserScan:
-        """A LaserScan of this LiDAR's ranges, as a robot would send it (sensor at the centre)."""
-        return LaserScan(
-            robot_id=robot_id,
-            seq=seq,
-            stamp=stamp,
-            angle_min=self.angle_min,
-            angle_max=self.angle_max,
-            angle_increment=self.angle_increment,
-            range_min=self.range_min,
-            range_max=self.range_max,
-            ranges=ranges,
-        )
+from common.robot import LidarParams
 
 
 class Lidar:

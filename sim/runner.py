@@ -16,23 +16,34 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
 from common.costmap import CostmapParams
 from common.gridpath import path_length
 from common.messages import Goal, LaserScan, Odometry
-from robot_agent.shield import SafetyShield
+from common.robot import DriveLimits, LidarParams
 from services.costmap.stage import CostmapStage
 from services.inference.planners.base import LocalPlanner
 from services.inference.stage import InferenceStage
 from services.waypoint.stage import WaypointStage
-from sim.kinematics import DriveLimits, RobotState, step
-from sim.lidar import Lidar, LidarParams
+from sim.kinematics import RobotState, step
+from sim.lidar import Lidar
 from sim.scenarios.unix_maze import Scenario, add_unexpected
 from sim.world import World
 
 ROBOT_ID = "r1"
+
+
+class CommandFilter(Protocol):
+    """The robot's on-board last check of a command against the newest scan (the agent's
+    `robot_agent.shield.SafetyShield` is one): returns the command to drive and a state,
+    "clear" when it left the command alone."""
+
+    def set_scan(self, scan: LaserScan) -> None: ...
+
+    def filter(self, v: float, w: float) -> tuple[float, float, str]: ...
 
 
 @dataclass
@@ -108,7 +119,7 @@ class ClosedLoop:
         costmap: CostmapParams | None = None,
         pose_jitter: float = 0.05,
         range_noise: float = 0.01,
-        shield: SafetyShield | None = None,
+        shield: CommandFilter | None = None,
     ):
         self.scenario, self.planner, self.seed = scenario, planner, seed
         self.shield = shield
@@ -135,7 +146,7 @@ class ClosedLoop:
         ranges = self.lidar.cast(
             occ, self.world.resolution, self.world.origin, r.x, r.y, r.yaw, self.rng
         )
-        scan = self.lidar.params.message(ROBOT_ID, seq, t, ranges)
+        scan = self.lidar.params.to_laserscan(ROBOT_ID, seq, t, ranges)
         odom = Odometry(robot_id=ROBOT_ID, seq=seq, stamp=t, x=r.x, y=r.y, yaw=r.yaw, v=r.v, w=r.w)
         return scan, odom
 

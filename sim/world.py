@@ -7,8 +7,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.geometry import rectangle_points, to_world_frame
+from common.geometry import to_world_frame
 from common.grid import OccupancyGrid
+from common.robot import Footprint
 
 
 @dataclass
@@ -70,15 +71,6 @@ class MovingObstacle:
             self.y += (ty - self.y) / dist * move
 
 
-@dataclass
-class Footprint:
-    length: float = 0.42
-    width: float = 0.33
-
-    def points(self, spacing: float) -> np.ndarray:
-        return rectangle_points(self.length, self.width, spacing)
-
-
 class World:
     """Static grid + moving obstacles + robot bodies; answers occupancy and collisions."""
 
@@ -95,7 +87,7 @@ class World:
         self._fp_points = self.footprint.points(0.5 * grid.resolution)
         # margin -> (points, half diagonal) of the footprint grown by it
         self._grown: dict[float, tuple[np.ndarray, float]] = {
-            0.0: (self._fp_points, math.hypot(self.footprint.length, self.footprint.width) / 2)
+            0.0: (self._fp_points, self.footprint.circumscribed_radius)
         }
         self.robots: dict[str, tuple[float, float, float]] = {}
         self.time = 0.0
@@ -174,10 +166,9 @@ class World:
 
     def _grown_footprint(self, margin: float) -> tuple[np.ndarray, float]:
         if margin not in self._grown:
-            fp = self.footprint
-            grown = Footprint(fp.length + 2 * margin, fp.width + 2 * margin)
-            reach = math.hypot(grown.length, grown.width) / 2
-            self._grown[margin] = (grown.points(0.5 * self.resolution), reach)
+            grown = self.footprint.grown(margin)
+            points = grown.points(0.5 * self.resolution)
+            self._grown[margin] = (points, grown.circumscribed_radius)
         return self._grown[margin]
 
     @staticmethod

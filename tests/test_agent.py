@@ -25,11 +25,11 @@ from common import keys
 from common.codec import decode, encode
 from common.config import AgentZenohSettings, ZenohSettings
 from common.messages import LaserScan, Status, VelocityCommand
+from common.robot import DriveLimits
 from common.transport import open_session, open_session_retrying, wait_until
 from robot_agent.agent import UNKNOWN_SCAN, AgentSettings, RobotAgent
-from robot_agent.drivers.sim import FLEET_SPACING, SimWorld
 from sacplanner.commands import agent as agent_command
-from sim.kinematics import DriveLimits
+from sim.driver import FLEET_SPACING, SimWorld
 
 WAIT_S = 5.0
 SPEED = 0.2

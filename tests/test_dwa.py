@@ -10,9 +10,10 @@ from costmaputil import boxes_costmap
 
 from common.costmap import INSCRIBED, LETHAL, CostmapGrid
 from common.geometry import rectangle_points, to_world_frame
+from common.robot import DriveLimits
 from services.inference.planners.base import PlannerInput
 from services.inference.planners.dwa import DWAParams, DWAPlanner
-from sim.kinematics import DriveLimits, RobotState, step
+from sim.kinematics import RobotState, step
 
 RES = 0.05
 SIZE = 160  # 8 m window, origin (0, 0): the robot at its centre is at (4, 4)

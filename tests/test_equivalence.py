@@ -28,10 +28,10 @@ from common.keys import Topic
 from common.messages import Goal, LaserScan, Odometry, VelocityCommand
 from common.transport import open_session_retrying, wait_until
 from robot_agent.drivers.base import SensorFrame
-from robot_agent.drivers.sim import SimWorld
 from sacplanner.commands.health import query_health
 from services.edge import SERVICE_NAMES, EdgeSettings
 from services.inference.registry import make_planner
+from sim.driver import SimWorld
 from sim.runner import ClosedLoop
 from sim.scenarios.unix_maze import SHIPPED_MAP, make_scenario
 

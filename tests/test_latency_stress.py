@@ -31,7 +31,6 @@ from common.keys import Topic
 from common.messages import Status, VelocityCommand
 from common.transport import open_session, open_session_retrying, wait_until
 from robot_agent.agent import AgentSettings, RobotAgent
-from robot_agent.drivers.sim import SimRobot, SimWorld
 from robot_agent.watchdog import LatencyWatchdog
 from services.base import COMMAND_QOS
 from services.costmap.stage import CostmapStage
@@ -39,6 +38,7 @@ from services.edge import EdgeSettings, close_services, start_services
 from services.inference.planners.base import LocalPlanner, PlannerInput, PlannerOutput
 from services.inference.stage import InferenceStage
 from services.waypoint.stage import WaypointStage
+from sim.driver import SimRobot, SimWorld
 
 pytestmark = pytest.mark.timeout(20)
 
@@ -181,7 +181,7 @@ class RecordingWatchdog(LatencyWatchdog):
     """The agent's own watchdog, also keeping the age of each command it accepted."""
 
     def __init__(self, settings: AgentSettings):
-        super().__init__(settings.command_timeout, settings.max_command_age, settings.limits)
+        super().__init__(settings.command_timeout, settings.max_command_age, settings.robot.limits)
         self.accepted_ages: list[float] = []
 
     def on_command(self, cmd: VelocityCommand, now: float) -> bool:

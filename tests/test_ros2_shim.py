@@ -34,16 +34,16 @@ from std_msgs.msg import String
 
 from common.config import AgentZenohSettings, ZenohSettings
 from common.grid import empty_grid
+from common.robot import DriveLimits
 from common.transport import wait_until
 from robot_agent.agent import STOPPED_STATES, AgentSettings, RobotAgent
 from robot_agent.drivers import ros2_convert as convert
 from robot_agent.drivers.base import SensorFrame
 from robot_agent.drivers.ros2 import Ros2Driver
 from robot_agent.drivers.ros2_spin import spinning_node
-from robot_agent.drivers.sim import SimRobot, SimWorld
 from sacplanner.commands import agent as agent_command
 from services.edge import EdgeSettings, run_edge
-from sim.kinematics import DriveLimits
+from sim.driver import SimRobot, SimWorld
 from sim.shapes import border_walls, fill_box
 from sim.world import World
 

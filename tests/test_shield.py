@@ -8,11 +8,9 @@ import numpy as np
 import pytest
 
 from common.messages import LaserScan
+from common.robot import DriveLimits, Footprint, LidarParams
 from robot_agent.agent import ShieldSettings
 from robot_agent.shield import SafetyShield, scan_points
-from sim.kinematics import DriveLimits
-from sim.lidar import LidarParams
-from sim.world import Footprint
 from training.presets import SHIELD_STOP_MARGIN, preset
 
 FOOTPRINT = Footprint(length=0.42, width=0.33)

@@ -8,15 +8,16 @@ import numpy as np
 import pytest
 
 from common.grid import FREE, OCCUPIED, UNKNOWN, MapFormatError, OccupancyGrid, load_map, save_map
-from sim.kinematics import DriveLimits, RobotState, integrate_arc, step
-from sim.lidar import Lidar, LidarParams
+from common.robot import DriveLimits, Footprint, LidarParams
+from sim.kinematics import RobotState, integrate_arc, step
+from sim.lidar import Lidar
 from sim.shapes import fill_disc
-from sim.world import Footprint, MovingObstacle, World
+from sim.world import MovingObstacle, World
 
 # Parameters the hand computations assume, pinned against changes of the defaults.
 SENSOR = {"fov": 2 * math.pi, "range_min": 0.05, "range_max": 8.0, "range_noise_std": 0.0}
 LIMITS = DriveLimits(v_max=0.5, v_min=-0.3, w_max=1.2, acc_v=1.0, acc_w=3.0, dec_v=1.5)
-JACKAL = Footprint(0.42, 0.33)
+JACKAL = Footprint(length=0.42, width=0.33)
 
 
 def lidar_params(**overrides) -> LidarParams:
@@ -246,7 +247,7 @@ def test_other_robots_are_solid_but_not_oneself():
 
 
 def test_footprint_points_cover_the_rectangle_edges():
-    pts = Footprint(0.42, 0.33).points(0.025)
+    pts = Footprint(length=0.42, width=0.33).points(0.025)
     assert pts[:, 0].min() == pytest.approx(-0.21) and pts[:, 0].max() == pytest.approx(0.21)
     assert pts[:, 1].min() == pytest.approx(-0.165) and pts[:, 1].max() == pytest.approx(0.165)
 

@@ -18,8 +18,8 @@ from common.config import AgentZenohSettings, ZenohSettings
 from common.messages import Status, VelocityCommand, Waypoint
 from common.transport import open_session_retrying, run_router
 from robot_agent.agent import AgentSettings, RobotAgent
-from robot_agent.drivers.sim import SimWorld
 from services.edge import EdgeSettings, run_edge
+from sim.driver import SimWorld
 
 WAIT_S = 8.0
 
@@ -113,7 +113,7 @@ def test_killing_inference_stops_the_robot_and_restarting_it_resumes_to_the_goal
             start_x = robot.pose[0]
         killed = time.monotonic()  # the service has closed: its token is gone
         v0 = 0.5  # the fastest the robot can go: the longest braking
-        bound = settings.command_timeout + 1.0 / settings.rate_hz + v0 / settings.limits.dec_v
+        bound = settings.command_timeout + 1.0 / settings.rate_hz + v0 / settings.robot.limits.dec_v
         assert _wait(lambda: robot.velocity == (0.0, 0.0), bound + 0.5)
         assert time.monotonic() - killed <= bound + 0.1
         assert _wait(lambda: any(s.state.startswith("stopped") for s in statuses[-3:]), 2.0)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 
 from common.messages import VelocityCommand
+from common.robot import DriveLimits
 from robot_agent.watchdog import DropReason, LatencyWatchdog
-from sim.kinematics import DriveLimits
 
 LIMITS = DriveLimits()
 TICK = 0.05

@@ -18,8 +18,9 @@ from pydantic import BaseModel, Field
 from common.costmap import CostmapGrid, CostmapParams, LayeredCostmap
 from common.geometry import distance_and_bearing
 from common.polar import StateBuilder, StateParams
-from sim.kinematics import DriveLimits, RobotState, step
-from sim.lidar import Lidar, LidarParams
+from common.robot import DriveLimits, LidarParams
+from sim.kinematics import RobotState, step
+from sim.lidar import Lidar
 from sim.scenarios.training import Episode, GeneratorParams, TrainingScenarioGenerator
 from training.reward import RewardParams, obstacle_proximity, reward, timeout_steps
 

@@ -139,7 +139,7 @@ def shielded_actor(actor: Callable) -> Callable:
                     env.episode.world.footprint, env.params.limits
                 )
             stamp = env.steps * env.params.dt
-            scan = env.lidar.params.message("eval", env.steps, stamp, env.last_ranges)
+            scan = env.lidar.params.to_laserscan("eval", env.steps, stamp, env.last_ranges)
             shield.set_scan(scan)  # taken where the robot stands: no motion to undo
             actions[i, 0], actions[i, 1], _ = shield.filter(*actions[i])
         return actions

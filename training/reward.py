@@ -15,7 +15,13 @@ from common.costmap import LETHAL, UNKNOWN, CostmapGrid
 
 class RewardParams(BaseModel):
     r_max: float = Field(20.0, gt=0, description="Reward at the waypoint / penalty on collision.")
-    goal_tolerance: float = Field(0.2, gt=0, description="Distance that counts as d_new = 0, m.")
+    goal_tolerance: float = Field(
+        0.2,
+        gt=0,
+        description="Distance to the episode's target that counts as d_new = 0, m: "
+        "tighter than the deployed goal tolerance (common.robot.GOAL_TOLERANCE_M), so a "
+        "policy trained to it stops inside the deployed one.",
+    )
     negative_progress_factor: float = Field(2.0, description="Multiplier of negative progress.")
     kernel_sigma: float = Field(0.25, gt=0, description="Gaussian kernel sigma, m.")
     kernel_half_width: float = Field(0.5, gt=0, description="Kernel truncated to this square, m.")

@@ -18,20 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-
-@dataclass(frozen=True)
-class ScanGeometry:
-    """How a LiDAR's ranges map to points (ROS sensor_msgs/LaserScan fields)."""
-
-    angle_min: float
-    angle_max: float
-    angle_increment: float
-    range_min: float
-    range_max: float
-    frame_id: str = "base_laser"
-    sensor_x: float = 0.0  # sensor pose in the robot's base frame, m and rad
-    sensor_y: float = 0.0
-    sensor_yaw: float = 0.0
+from common.robot import ScanGeometry
 
 
 @dataclass(frozen=True)

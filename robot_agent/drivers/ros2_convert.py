@@ -20,7 +20,8 @@ from nav_msgs.msg import Odometry
 from sensor_msgs.msg import LaserScan
 
 from common.geometry import wrap_angle
-from robot_agent.drivers.base import GoalPose, OdomReading, ScanGeometry
+from common.robot import ScanGeometry
+from robot_agent.drivers.base import GoalPose, OdomReading
 
 DEFAULT_SCAN_FRAME = "base_laser"  # for a scan whose header has no frame_id
 DEFAULT_ODOM_FRAME = "odom"

@@ -149,8 +149,8 @@ def _run_fleet(size: int, args) -> dict[str, Any]:
 
 
 def _fleet_worlds(size: int, args) -> list:
-    from robot_agent.drivers.sim import SimWorld
-    from sim.lidar import LidarParams
+    from common.robot import LidarParams
+    from sim.driver import SimWorld
 
     ids = [f"r{k + 1}" for k in range(size)]
     per = args.robots_per_world

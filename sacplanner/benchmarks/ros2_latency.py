@@ -76,7 +76,7 @@ def run(args) -> dict:
 def _native(endpoint: str, scans: int) -> tuple[list[float], list[float]]:
     """Scan stamps and apply times of the Zenoh-native agent."""
     from robot_agent.agent import RobotAgent
-    from robot_agent.drivers.sim import SimWorld
+    from sim.driver import SimWorld
 
     with SimWorld(_empty_room(), {"native": (POSE, None)}) as sim:
         driver = _timed(sim.robot("native"), execute=False)
@@ -261,7 +261,7 @@ def _ros_messages(scan_type, odom_type):
 def _empty_room():
     """The "open" scenario's room: 12 x 8 m, walls only."""
     from common.grid import empty_grid
-    from robot_agent.drivers.sim import OPEN_ROOM_M
+    from sim.driver import OPEN_ROOM_M
     from sim.shapes import border_walls
     from sim.world import World
 

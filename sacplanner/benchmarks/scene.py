@@ -8,7 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.lidar import Lidar, LidarParams
+from common.robot import LidarParams
+from sim.lidar import Lidar
 from sim.scenarios.training import Episode, TrainingScenarioGenerator
 
 

@@ -24,8 +24,7 @@ from common import keys
 from common.config import AgentZenohSettings
 from common.grid import save_map
 from robot_agent.agent import PLANNERS, AgentSettings, RobotAgent
-from robot_agent.drivers.sim import SCENARIOS, SimRobot, SimWorld
-from sim.lidar import LidarParams
+from sim.driver import SCENARIOS, SimRobot, SimWorld
 
 log = logging.getLogger(__name__)
 
@@ -138,8 +137,10 @@ def _run_sim(robot_ids: list[str], settings: AgentSettings, args: argparse.Names
     world = SimWorld.from_scenario(
         args.scenario,
         robot_ids=robot_ids,
-        limits=settings.limits,
-        lidar=LidarParams(rate_hz=settings.rate_hz, range_noise_std=args.lidar_noise),
+        limits=settings.robot.limits,
+        lidar=settings.robot.lidar.model_copy(
+            update={"rate_hz": settings.rate_hz, "range_noise_std": args.lidar_noise}
+        ),
         seed=args.seed,
     )
     agents = [RobotAgent(rid, world.robot(rid), settings) for rid in robot_ids]

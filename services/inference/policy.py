@@ -14,6 +14,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from common.robot import DEFAULT_ROBOT
+
 LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0
 
 
@@ -30,8 +32,8 @@ class NetworkConfig:
     feature_dim: int = 50
     hidden_dim: int = 1024
     mlp_layers: int = 4
-    action_low: tuple[float, float] = (-0.3, -1.2)
-    action_high: tuple[float, float] = (0.5, 1.2)
+    action_low: tuple[float, float] = DEFAULT_ROBOT.limits.action_low
+    action_high: tuple[float, float] = DEFAULT_ROBOT.limits.action_high
 
 
 class Encoder(nn.Module):

@@ -4,30 +4,34 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from common.robot import DEFAULT_ROBOT, RobotModel
 from services.inference.planners.base import LocalPlanner
-from sim.kinematics import DriveLimits
 
 PLANNER_NAMES = ("sac", "dwa", "sp")
 
 
 def make_planner(
-    name: str, policy_path: str | Path | None = None, limits: DriveLimits | None = None
+    name: str, policy_path: str | Path | None = None, robot: RobotModel | None = None
 ) -> LocalPlanner:
     """The planner called `name`: "sac" (the shipped policy), "dwa" or "sp" (shortest path).
 
     `policy_path` is for "sac" only (default: the shipped models/sacplanner-drq.pt); the
-    policy's own action scale bounds its commands, so `limits` applies to dwa and sp.
+    policy's own action scale bounds its commands, so `robot` (its drive limits, and for
+    dwa its footprint) applies to dwa and sp.
     """
+    robot = robot or DEFAULT_ROBOT
     if name == "sac":
         return _sac_planner(policy_path)
     if name == "dwa":
-        from services.inference.planners.dwa import DWAPlanner
+        from services.inference.planners.dwa import DWAParams, DWAPlanner
 
-        return DWAPlanner(limits)
+        fp = robot.footprint
+        params = DWAParams(footprint_length=fp.length, footprint_width=fp.width)
+        return DWAPlanner(robot.limits, params)
     if name == "sp":
         from services.inference.planners.shortest_path import ShortestPathPlanner
 
-        return ShortestPathPlanner(limits)
+        return ShortestPathPlanner(robot.limits)
     raise ValueError(f"unknown planner {name!r}, choose one of {', '.join(PLANNER_NAMES)}")
 
 

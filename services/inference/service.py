@@ -26,7 +26,6 @@ from common.messages import Costmap, Name, VelocityCommand, Waypoint, WireModel
 from services.base import COMMAND_QOS, SeqPairs, ServiceSettings, ZenohService
 from services.inference.registry import PLANNER_NAMES
 from services.inference.stage import InferenceStage, Pair
-from sim.kinematics import DriveLimits
 
 log = logging.getLogger(__name__)
 
@@ -50,9 +49,6 @@ class InferenceServiceSettings(ServiceSettings):
     )
     policy_path: str | None = Field(
         None, description="SAC policy checkpoint (default: the shipped models/sacplanner-drq.pt)."
-    )
-    limits: DriveLimits = Field(
-        default_factory=DriveLimits, description="Velocity and acceleration limits of dwa and sp."
     )
     batch_window_ms: float = Field(
         2.0,

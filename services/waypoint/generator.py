@@ -35,6 +35,7 @@ from pydantic import BaseModel, Field
 
 from common.costmap import INSCRIBED, UNKNOWN, CostmapGrid
 from common.messages import MAX_WAYPOINTS
+from common.robot import GOAL_TOLERANCE_M
 
 
 class WaypointParams(BaseModel):
@@ -64,7 +65,7 @@ class WaypointParams(BaseModel):
         "more than a robot moves in a tick, short enough not to jump to a later leg of the path.",
     )
     goal_tolerance: float = Field(
-        0.3,
+        GOAL_TOLERANCE_M,
         gt=0,
         description="Goal reached within this distance of the path's end, m (about the Jackal's "
         "circumscribed radius; latched until the next plan).",

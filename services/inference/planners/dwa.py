@@ -39,8 +39,8 @@ from skimage.graph import MCP
 
 from common.costmap import INSCRIBED, LETHAL, UNKNOWN, CostmapGrid, read_cells
 from common.geometry import rectangle_points
+from common.robot import DEFAULT_ROBOT, DriveLimits
 from services.inference.planners.base import LocalPlanner, PlannerInput, PlannerOutput
-from sim.kinematics import DriveLimits
 
 
 class DWAParams(BaseModel):
@@ -94,12 +94,13 @@ class DWAParams(BaseModel):
         "alignment and goal_front critics.",
     )
     footprint_length: float = Field(
-        0.42,
+        DEFAULT_ROBOT.footprint.length,
         ge=0,
-        description="Footprint length checked against lethal cells, m (Jackal, as CostmapParams); "
-        "0 checks the centre only.",
+        description="Footprint length checked against lethal cells, m; 0 checks the centre only.",
     )
-    footprint_width: float = Field(0.33, ge=0, description="Footprint width, m (Jackal).")
+    footprint_width: float = Field(
+        DEFAULT_ROBOT.footprint.width, ge=0, description="Footprint width, m."
+    )
     local_goal: Literal["plan", "waypoint"] = Field(
         "plan",
         description="'plan': the goal is where the global plan leaves the local window (ROS); "

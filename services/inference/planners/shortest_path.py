@@ -15,8 +15,8 @@ from pydantic import BaseModel, Field
 from common.costmap import INSCRIBED, CostmapGrid
 from common.geometry import distance_and_bearing
 from common.gridpath import NEUTRAL_COST, navfn_costs, shortest_path
+from common.robot import DriveLimits
 from services.inference.planners.base import LocalPlanner, PlannerInput, PlannerOutput
-from sim.kinematics import DriveLimits
 
 
 class ShortestPathParams(BaseModel):

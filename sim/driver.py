@@ -23,9 +23,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.grid import OccupancyGrid, empty_grid
-from robot_agent.drivers.base import Driver, GoalPose, OdomReading, ScanGeometry, SensorFrame
-from sim.kinematics import DriveLimits, RobotState, step
-from sim.lidar import Lidar, LidarParams
+from common.robot import DriveLimits, LidarParams, ScanGeometry
+from robot_agent.drivers.base import Driver, GoalPose, OdomReading, SensorFrame
+from sim.kinematics import RobotState, step
+from sim.lidar import Lidar
 from sim.scenarios.unix_maze import CASES, add_unexpected, make_scenario, plan_path
 from sim.shapes import border_walls
 from sim.world import World
