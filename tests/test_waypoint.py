@@ -11,8 +11,10 @@ from common.grid import OccupancyGrid, empty_grid
 from common.gridpath import path_length
 from common.messages import Costmap, Goal, TraceEntry, Waypoint
 from services.waypoint.generator import WaypointGenerator, WaypointParams, cut_waypoints
-from services.waypoint.global_planner import GlobalPlanner
+from services.waypoint.global_planner import GlobalPlanner, GlobalPlannerParams
 from services.waypoint.stage import WaypointStage, WaypointStageParams
+from sim.scenarios.training import FAMILIES, TrainingScenarioGenerator
+from sim.scenarios.unix_maze import make_scenario, plan_path
 from sim.shapes import border_walls, fill_box
 
 RES = 0.05
@@ -313,3 +315,36 @@ def test_a_search_stopped_at_the_goal_gives_the_full_search_path():
     assert early.potential[goal] == full.potential[goal]
     np.testing.assert_array_equal(shortest_path(costs, start, goal), full.path_to(goal))
     assert np.isfinite(early.potential).sum() < np.isfinite(full.potential).sum()
+
+
+# --- one global planner: the stage's, the scenarios' and the training generator's ---
+
+
+def _raw_stage(grid: OccupancyGrid) -> WaypointStage:
+    """The waypoint stage with exact end points and no smoothing: the raw cell-centre path."""
+    raw = GlobalPlannerParams(endpoint_tolerance=0.0, smoothing_window=1)
+    return WaypointStage(grid, WaypointStageParams(planner=raw))
+
+
+def test_scenario_plans_are_the_waypoint_stages_paths():
+    sc = make_scenario("c1")
+    (sx, sy, _), (gx, gy, _) = sc.start, sc.goal
+    scenario_path = plan_path(sc.map, sc.start, sc.goal)
+
+    raw = _raw_stage(sc.map).set_goal(_goal(gx, gy), _local(sx, sy), sx, sy)
+    np.testing.assert_array_equal(raw.points, scenario_path)
+
+    # The stage's own plan smooths that path: the same cells, each point moved by under 2 cells.
+    smooth = WaypointStage(sc.map).set_goal(_goal(gx, gy), _local(sx, sy), sx, sy)
+    assert smooth.points.shape == scenario_path.shape
+    assert np.hypot(*(smooth.points - scenario_path).T).max() < 2 * RES
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_training_episode_paths_are_the_waypoint_stages_paths(family):
+    gen = TrainingScenarioGenerator()
+    for index in range(3):
+        ep = gen.sample("eval", 0, index, family)
+        (sx, sy, _), (gx, gy) = ep.start, ep.path[-1]
+        plan = _raw_stage(ep.known_map).set_goal(_goal(gx, gy), _local(sx, sy), sx, sy)
+        np.testing.assert_array_equal(plan.points.astype(np.float32), ep.path)

@@ -10,6 +10,10 @@ nearest passable cell within ``endpoint_tolerance``.
 Without a static map (a robot that runs without one) the planner plans on a free canvas that
 covers the local window, the robot and the goal: space the robot has not seen is free, as
 with NavFn's ``allow_unknown`` on a rolling global costmap.
+
+It is the one global planner of the project: the test scenarios (C1-C4) and the training
+episode generator plan with it too, on their known map alone, with ``endpoint_tolerance`` 0
+and ``smoothing_window`` 1 (the raw path of cell centres between the exact end points).
 """
 
 from __future__ import annotations
@@ -53,6 +57,12 @@ class GlobalPlannerParams(BaseModel):
         description="Moving average over path points, cells (5 = 0.25 m): removes the 8-connected "
         "staircase so waypoint headings are steady; points it would move onto impassable cells "
         "keep their raw position. 1 disables it.",
+    )
+    end_at_goal: bool = Field(
+        True,
+        description="The path's last point is the requested goal; False leaves the centre of "
+        "the goal's cell (the training generator's paths, along which it draws its waypoints "
+        "and obstacles).",
     )
     canvas_margin: float = Field(
         2.0, ge=0, description="No static map: free margin around window, robot and goal, m."
@@ -128,7 +138,7 @@ class GlobalPlanner:
         # Exact endpoints where they are the requested ones (they lie in the end cells).
         if start_ok == start:
             points[0] = start_xy
-        if goal_ok == goal:
+        if goal_ok == goal and self.params.end_at_goal:
             points[-1] = goal_xy
         return GlobalPlan("ok", points, costmap, start_ok, goal_ok)
 

@@ -21,12 +21,17 @@ from pydantic import BaseModel, Field
 from common.costmap import INSCRIBED, CostmapParams, inflate
 from common.geometry import wrap_angle
 from common.grid import OccupancyGrid, empty_grid
-from common.gridpath import PotentialField, navfn_costs, path_length, point_along, shortest_path
+from common.gridpath import PotentialField, path_length, point_along
+from services.waypoint.global_planner import GlobalPlanner, GlobalPlannerParams
 from sim.shapes import border_walls, fill_box, fill_disc, fill_segment
 from sim.world import MovingObstacle, World
 
 FAMILIES = ("open", "doorway", "tight_turn", "obstacle_in_way", "moving_obstacle")
 SPLITS = {"train": 0, "eval": 1, "test": 2}
+# The global planner as the episodes are drawn with it: a start or target in an impassable
+# cell makes the layout infeasible (no tolerance), and the path is the raw cell-centre one,
+# ending at the target's cell centre.
+_PLANNER = GlobalPlannerParams(endpoint_tolerance=0.0, smoothing_window=1, end_at_goal=False)
 
 
 class GeneratorParams(BaseModel):
@@ -139,21 +144,15 @@ class TrainingScenarioGenerator:
         )
 
     def _plan(self, grid: OccupancyGrid, start, target) -> np.ndarray:
-        """Global path on the inflated known map (NavFn costs), in world coordinates."""
-        cost = inflate(grid.occupied(), self.costmap)
-        start_cell = _cell(grid, start)
-        goal_cell = _cell(grid, target)
-        if cost[goal_cell] >= INSCRIBED or cost[start_cell] >= INSCRIBED:
-            raise InfeasibleLayout("start or target too close to an obstacle")
-        cells = shortest_path(navfn_costs(cost), start_cell, goal_cell)
-        if len(cells) < 2:
-            raise InfeasibleLayout("no global path")
-        xs, ys = grid.cell_to_world(cells[:, 0], cells[:, 1])
-        pts = np.stack([xs, ys], axis=-1)
-        pts[0] = start[:2]
-        if path_length(pts) < self.params.waypoint_min:
+        """The global path on the known map, in world coordinates, from the start to the centre
+        of the target's cell (the waypoint stage's planner, raw: see ``_PLANNER``)."""
+        params = _PLANNER.model_copy(update={"costmap": self.costmap})
+        plan = GlobalPlanner(grid, params).plan(start[:2], target)
+        if not plan.ok or len(plan.points) < 2:
+            raise InfeasibleLayout(f"no global path ({plan.status})")
+        if path_length(plan.points) < self.params.waypoint_min:
             raise InfeasibleLayout("target too close")
-        return pts
+        return plan.points
 
     def _check_feasible(self, grid: OccupancyGrid, start, waypoint) -> None:
         """A path with the clearance must exist in the true world (unexpected obstacles too)."""

@@ -29,10 +29,11 @@ from pathlib import Path
 
 import numpy as np
 
-from common.costmap import CostmapParams, inflate
+from common.costmap import CostmapParams
 from common.geometry import wrap_angle
 from common.grid import OccupancyGrid, empty_grid, save_map
-from common.gridpath import navfn_costs, path_length, point_along, shortest_path
+from common.gridpath import path_length, point_along
+from services.waypoint.global_planner import GlobalPlanner, GlobalPlannerParams
 from sim.shapes import border_walls, fill_box, fill_segment
 from sim.world import MovingObstacle, World
 
@@ -195,17 +196,18 @@ def add_unexpected(
 def plan_path(
     grid: OccupancyGrid, start: Pose, goal: Pose, costmap: CostmapParams | None = None
 ) -> np.ndarray:
-    """The global plan (N, 2) in world coordinates: NavFn costs on the inflated known map."""
-    costs = navfn_costs(inflate(grid.occupied(), costmap or CostmapParams()))
-    s_row, s_col = grid.world_to_cell(start[0], start[1])
-    g_row, g_col = grid.world_to_cell(goal[0], goal[1])
-    cells = shortest_path(costs, (int(s_row), int(s_col)), (int(g_row), int(g_col)))
-    if len(cells) < 2:
-        raise ValueError(f"no global path from {start[:2]} to {goal[:2]}")
-    xs, ys = grid.cell_to_world(cells[:, 0], cells[:, 1])
-    points = np.stack([xs, ys], axis=-1)
-    points[0], points[-1] = start[:2], goal[:2]
-    return points
+    """The global plan (N, 2) in world coordinates, from the exact start to the exact goal.
+
+    The waypoint stage's planner on the known map alone, without endpoint tolerance or
+    smoothing: the raw cell-centre path, which C2's box is placed on.
+    """
+    params = GlobalPlannerParams(
+        costmap=costmap or CostmapParams(), endpoint_tolerance=0.0, smoothing_window=1
+    )
+    plan = GlobalPlanner(grid, params).plan(start[:2], goal[:2])
+    if not plan.ok or len(plan.points) < 2:
+        raise ValueError(f"no global path from {start[:2]} to {goal[:2]} ({plan.status})")
+    return plan.points
 
 
 def _fresh_world(grid: OccupancyGrid, pedestrians: list[MovingObstacle]) -> World:
