@@ -9,9 +9,7 @@ import pytest
 
 from common.messages import LaserScan
 from common.robot import DriveLimits, Footprint, LidarParams
-from robot_agent.agent import ShieldSettings
 from robot_agent.shield import SafetyShield, scan_points
-from training.presets import SHIELD_STOP_MARGIN, preset
 
 FOOTPRINT = Footprint(length=0.42, width=0.33)
 LIMITS = DriveLimits()
@@ -176,11 +174,3 @@ def test_without_a_scan_the_shield_stops_any_motion():
 def test_margins_must_be_ordered():
     with pytest.raises(ValueError, match="stop_margin <= slow_margin"):
         SafetyShield(FOOTPRINT, LIMITS, slow_margin=0.01, stop_margin=0.05)
-
-
-def test_the_margin_preset_trains_on_the_stop_zone_the_robot_shields():
-    """edge-cpu-margin counts entering the shield's stop zone as a collision; training
-    cannot import the robot agent, so its copy of the margin is pinned here."""
-    assert ShieldSettings().stop_margin == SHIELD_STOP_MARGIN
-    assert SafetyShield(FOOTPRINT, LIMITS).stop_margin == SHIELD_STOP_MARGIN
-    assert preset("edge-cpu-margin").env.collision_margin == SHIELD_STOP_MARGIN

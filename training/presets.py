@@ -1,6 +1,6 @@
-"""Training presets: ``paper`` (Table I and the paper's network sizes, for a GPU) and
-``edge-cpu`` (the shipped policy, sized for a 2-core CPU), ``edge-cpu-pure`` (the
-same network trained the paper's way: no demonstrations, 1-step returns)."""
+"""Training presets: ``edge-cpu`` (the shipped policy, sized for a 2-core CPU),
+``edge-cpu-pure`` (its state and network trained the paper's way), ``paper`` (Table I and
+the paper's network sizes, for a GPU) and ``smoke`` (for tests)."""
 
 from __future__ import annotations
 
@@ -54,6 +54,7 @@ class TrainConfig:
 
 
 def _paper() -> TrainConfig:
+    """The paper's 2x68x116 state, stride-1 convolutions and 4 x 1024 MLPs, DrQ at +-4 px."""
     net = NetworkConfig(
         obs_shape=(2, 68, 116), conv_strides=(1, 1, 1, 1), hidden_dim=1024, mlp_layers=4
     )
@@ -62,14 +63,17 @@ def _paper() -> TrainConfig:
 
 
 def _edge_cpu() -> TrainConfig:
+    """The shipped policy's recipe: DrQ on two stacked polar states, taught by the
+    shortest-path planner (demonstrations, DAgger labels, a Q-filtered BC term)."""
     # 64 angle rows (5.6 degrees) and inflated costs at gamma 10: imitating the shortest-path
     # planner (DAgger, 40 tight-turn/doorway episodes) went from 6/40 and 24/40 successes
     # at 32 rows, gamma 1, to 19/40 and 39/40 (docs/results.md).
     state = StateParams(n_angle=64, n_range=32, cost_gamma=10.0)
-    # Two states 0.2 s apart: one shows where a pedestrian is, two which way it walks. The
-    # teacher waits for crossing pedestrians because it is told their velocities; with one
-    # state the agent could not tell a walking pedestrian from a standing one (run v5:
-    # 13 of its 40 failures on 1,000 validation episodes were hit by one).
+    # Two states 0.2 s apart: one shows where a pedestrian is, two which way it walks (the
+    # teacher, told the pedestrians' velocities, waits for them) and which way the robot
+    # is already turning. On 1,000 validation episodes, one state: 96.0% success, 13
+    # collisions with a pedestrian, 19 timeouts turning back and forth before a box or a wall;
+    # two: 98.6%, 3 collisions with a pedestrian (docs/results.md).
     frames = 2
     net = NetworkConfig(
         obs_shape=(2 * frames, 64, 32), conv_strides=(2, 2, 1, 1), hidden_dim=256, mlp_layers=3
@@ -92,12 +96,14 @@ def _edge_cpu() -> TrainConfig:
         bc_filtered_weight=4.0,
         critic_warmup_updates=2000,
         # The actor's own encoder: shared, the critic loss reshapes the cloned features
-        # under the actor (run v3: tight turns 80% at 27 min, same as with +-2 px).
+        # under the actor (300 validation episodes: tight turns 80% at 27 minutes shared,
+        # 98% at 16 minutes with its own; docs/results.md).
         actor_encoder=True,
         served_ema=0.001,  # about 1,000 actor steps (2 minutes of training) averaged
     )
-    # The narrow families are where the first shipped run failed: train on more of them
-    # (evaluation keeps the generator's default mix).
+    # More of the narrow families, where a policy trained on the default mix fails most
+    # (tight turns 15%, doorways 61%, open space 97% success; docs/results.md). Evaluation
+    # keeps the generator's default mix.
     weights = {
         "open": 0.1,
         "doorway": 0.25,
@@ -125,6 +131,7 @@ def _edge_cpu() -> TrainConfig:
 
 
 def _edge_cpu_pure() -> TrainConfig:
+    """edge-cpu's state and network the paper's way: one state, no teacher, 1-step returns."""
     cfg = _edge_cpu()
     return replace(
         cfg,
@@ -136,7 +143,7 @@ def _edge_cpu_pure() -> TrainConfig:
             bc_filtered_weight=0.0,
             critic_warmup_updates=0,
             actor_encoder=False,
-            pad=2,  # its reported run's shift
+            pad=2,  # the shift of its run in docs/results.md
             served_ema=0.0,
         ),
         env=EnvParams(state=cfg.env.state),  # one state, as the paper's DrQ
@@ -146,38 +153,6 @@ def _edge_cpu_pure() -> TrainConfig:
         bc_pretrain_updates=0,
         expert=ExpertParams(),
     )
-
-
-# The robot agent's shield stops a command that would come within 2 cm of an obstacle
-# (robot_agent/shield.py, stop_margin); v8, trained on contact only, passes walls' ends
-# closer than that, so the shield has to take over there (docs/results.md).
-SHIELD_STOP_MARGIN = 0.02
-
-
-def _edge_cpu_margin() -> TrainConfig:
-    """edge-cpu, with coming within the shield's stop zone counted as a collision."""
-    cfg = _edge_cpu()
-    return replace(cfg, env=cfg.env.model_copy(update={"collision_margin": SHIELD_STOP_MARGIN}))
-
-
-def _edge_cpu_gap() -> TrainConfig:
-    """edge-cpu, its two stacked states 0.6 s apart instead of 0.2 s. v8's four pedestrian
-    collisions in 1,000 report episodes were all crossing pedestrians it drove into at full
-    speed (standing still, none is hit): a pedestrian crossing at 0.5 m/s moves under one
-    5.6-degree angle row in 0.2 s at 1.5 m, two to three rows in 0.6 s. Trained as runs
-    v10 and v13 (training seeds 0 and 1): neither beat v8 on validation episodes, and the
-    two differed as much as the gap and the plain recipe did (docs/results.md)."""
-    cfg = _edge_cpu()
-    return replace(cfg, env=cfg.env.model_copy(update={"frame_gap": 3}))
-
-
-def _edge_cpu_escape() -> TrainConfig:
-    """edge-cpu with the teacher that, where a pedestrian's walk comes over the robot,
-    stands or backs off instead of driving on: on 500 held-out moving-obstacle episodes
-    (eval seed 2) 11 collisions -> 1. Trained as run v11: the student was less safe than
-    edge-cpu's v8 on validation episodes (docs/results.md)."""
-    cfg = _edge_cpu()
-    return replace(cfg, expert=cfg.expert.model_copy(update={"escape": True}))
 
 
 def _smoke() -> TrainConfig:
@@ -200,9 +175,6 @@ def _smoke() -> TrainConfig:
 PRESETS = {
     "paper": _paper,
     "edge-cpu": _edge_cpu,
-    "edge-cpu-escape": _edge_cpu_escape,
-    "edge-cpu-gap": _edge_cpu_gap,
-    "edge-cpu-margin": _edge_cpu_margin,
     "edge-cpu-pure": _edge_cpu_pure,
     "smoke": _smoke,
 }

@@ -15,9 +15,7 @@ log = logging.getLogger("sacplanner.train")
 def register(sub) -> None:
     p = sub.add_parser("train", help="train a policy (progress bar, CSV, checkpoints)")
     p.add_argument("--algo", choices=["drq", "rad", "sac"], default="drq")
-    p.add_argument(
-        "--preset", default="edge-cpu", help="paper | edge-cpu | edge-cpu-margin | edge-cpu-pure"
-    )
+    p.add_argument("--preset", default="edge-cpu", help="edge-cpu | edge-cpu-pure | paper | smoke")
     p.add_argument(
         "--obs", default="polar", choices=["polar", "cart_rotated", "cart_arrow", "cart_channel"]
     )
