@@ -15,10 +15,12 @@ collision_monitor "approach" behaviour, it forward-simulates the commanded
   own speed if slower), else creeping at the safe turn rate nearest its own, else
   a stop.
 
-Why not simply stop: the first version stopped whenever a point inside the slow
-zone came any nearer or braking was too late. A policy rounding C1's divider a
-few cm from its tip kept asking to round it, the shield kept refusing, and the
-robot stood there until the run timed out (5 of 10 runs with one policy).
+Why not simply stop: a shield that stops whenever a point inside the slow zone
+comes any nearer, or braking is too late, holds a robot beside a wall's end for
+good. A policy rounding C1's divider a few cm from its tip keeps asking to round
+it, every answer is a stop, and nothing moves the robot off the wall (5 of 10 C1
+runs stalled so with the shipped policy; none with the slow zone that only slows
+and the nearest safe command; docs/results.md).
 
 Defaults (Jackal-sized robot, 0.5 m/s, 1.5 m/s^2 braking):
 

@@ -82,8 +82,9 @@ class AgentConfig:
     during SAC the critic loss reshapes a shared encoder under the cloned actor."""
     served_ema: float = 0.0
     """EMA rate, per actor step, of the served copy of the actor's encoder + actor (0: serve
-    the live actor). Between 5-minute checkpoints the live actor's success moved by several
-    points (run v4, 82-98% on 300 episodes); an average of its recent weights is steadier."""
+    the live actor). Between 5-minute checkpoints the live actor's success moves by several
+    points (82-98% on 300 validation episodes); an average of its recent weights is steadier
+    (93.5% live, 96.0% averaged on 1,000; docs/results.md)."""
     network: NetworkConfig = field(default_factory=NetworkConfig)
 
 
