@@ -31,7 +31,6 @@ from dataclasses import dataclass, field
 from typing import Any, Literal, get_args
 
 import msgpack
-import numpy as np
 import zenoh
 from pydantic import BaseModel, Field, model_validator
 
@@ -47,6 +46,7 @@ from common.messages import (
     VelocityCommand,
 )
 from common.robot import GOAL_TOLERANCE_M, RobotModel
+from common.stats import percentiles_ms
 from common.transport import is_connected, open_session_retrying
 from robot_agent.drivers.base import Driver, GoalPose, SensorFrame
 from robot_agent.shield import SafetyShield
@@ -168,17 +168,12 @@ class AgentMetrics:
 
     def summary(self) -> dict[str, Any]:
         """A JSON-ready digest: counts, latency percentiles (ms), time per state (s)."""
-        latency_ms = np.asarray(self.latencies, dtype=np.float64) * 1000.0
-        percentiles: dict[str, float] = {}
-        if latency_ms.size:
-            percentiles = {f"p{q}": float(np.percentile(latency_ms, q)) for q in (50, 95, 99)}
-            percentiles["max"] = float(latency_ms.max())
         return {
             "scans_sent": self.scans_sent,
             "accepted": self.accepted,
             "rejected": self.rejected,
             "dropped": dict(self.dropped),
-            "latency_ms": percentiles,
+            "latency_ms": percentiles_ms(self.latencies, (50, 95, 99), with_max=True),
             "watchdog_s": {k: round(v, 3) for k, v in self.watchdog_durations.items()},
             "state_s": {k: round(v, 3) for k, v in self.state_durations.items()},
         }

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from common.host import cpu_model
+from common.stats import percentiles_ms
 
 
 def single_thread(torch: bool = False) -> None:
@@ -42,9 +43,10 @@ def time_calls(fn: Callable[[int], object], n: int, warmup: int = 10) -> np.ndar
 
 def summary(prefix: str, seconds: np.ndarray) -> dict[str, float]:
     ms = np.asarray(seconds) * 1e3
+    percentiles = percentiles_ms(seconds, (50, 90), digits=4)
     return {
-        f"{prefix}_ms_median": round(float(np.median(ms)), 4),
-        f"{prefix}_ms_p90": round(float(np.percentile(ms, 90)), 4),
+        f"{prefix}_ms_median": percentiles["p50"],
+        f"{prefix}_ms_p90": percentiles["p90"],
         f"{prefix}_ms_mean": round(float(ms.mean()), 4),
         f"{prefix}_calls": int(ms.size),
     }

@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from common.stats import percentiles_ms
 from sacplanner.benchmarks.common import loopback_endpoint
 
 DESCRIPTION = "fleet scan->command round trip on a `sacplanner serve` edge vs the Zenoh floor, ms"
@@ -433,11 +434,8 @@ def _scan_like():
 def _percentiles_ms(name: str, seconds: np.ndarray, with_max: bool = False) -> dict[str, Any]:
     if seconds.size == 0:
         return {f"{name}_p50_ms": None, f"{name}_p99_ms": None}
-    ms = seconds * 1e3
-    figures = {f"{name}_p{q}_ms": round(float(np.percentile(ms, q)), 2) for q in (50, 99)}
-    if with_max:
-        figures[f"{name}_max_ms"] = round(float(ms.max()), 2)
-    return figures
+    figures = percentiles_ms(seconds, (50, 99), with_max=with_max, digits=2)
+    return {f"{name}_{key}_ms": value for key, value in figures.items()}
 
 
 def _progress(message: str) -> None:

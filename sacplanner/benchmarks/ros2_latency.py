@@ -30,6 +30,7 @@ from contextlib import contextmanager
 
 import numpy as np
 
+from common.stats import percentiles_ms
 from sacplanner.benchmarks.common import loopback_endpoint
 
 DESCRIPTION = "ROS 2 shim round trip (/scan -> /cmd_vel) vs the Zenoh-native agent's, ms"
@@ -175,12 +176,8 @@ def _chain(starts: list[float], *stages: list[float]) -> list[tuple[float, ...]]
 def _percentiles(prefix: str, seconds: list[float]) -> dict[str, float]:
     if not seconds:
         return {f"{prefix}_ms_{q}": float("nan") for q in ("p50", "p99", "max")}
-    ms = np.asarray(seconds) * 1e3
-    return {
-        f"{prefix}_ms_p50": round(float(np.percentile(ms, 50)), 3),
-        f"{prefix}_ms_p99": round(float(np.percentile(ms, 99)), 3),
-        f"{prefix}_ms_max": round(float(ms.max()), 3),
-    }
+    figures = percentiles_ms(seconds, (50, 99), with_max=True, digits=3)
+    return {f"{prefix}_ms_{key}": value for key, value in figures.items()}
 
 
 @contextmanager
