@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, Field
 
-from common.grid import OccupancyGrid, crop_window
+from common.grid import OCCUPIED_THRESHOLD, OccupancyGrid, crop_window
 from common.robot import DEFAULT_ROBOT, Footprint
 
 FREE = 0
@@ -252,7 +252,7 @@ class LayeredCostmap:
             return out
         ox, oy = self.origin
         window = crop_window(self.static_map, ox, oy, self.rows, self.cols)
-        out[window >= 65] = LETHAL
+        out[window >= OCCUPIED_THRESHOLD] = LETHAL
         if self.params.track_unknown_space:
             out[window < 0] = UNKNOWN
         return out

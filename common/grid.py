@@ -17,6 +17,10 @@ import yaml
 UNKNOWN = -1
 FREE = 0
 OCCUPIED = 100
+# A cell is an obstacle at this occupancy (0-100) and above: map_server's default
+# occupied_thresh of 0.65, used by every reader of a grid (costmap, planners, simulator).
+OCCUPIED_THRESHOLD = 65
+FREE_THRESHOLD = 19.6  # map_server's free_thresh (0.196): a cell below it is free
 
 
 @dataclass
@@ -40,7 +44,7 @@ class OccupancyGrid:
         return self.data.shape[0] * self.resolution
 
     def occupied(self) -> np.ndarray:
-        return self.data >= 50
+        return self.data >= OCCUPIED_THRESHOLD
 
     def unknown(self) -> np.ndarray:
         return self.data < 0
@@ -93,8 +97,8 @@ def load_map(yaml_path: str | Path) -> OccupancyGrid:
     if pixels is None:
         raise MapFormatError(f"{yaml_path}: cannot read image {image_path}")
     negate = int(meta.get("negate", 0))
-    occupied_thresh = float(meta.get("occupied_thresh", 0.65))
-    free_thresh = float(meta.get("free_thresh", 0.196))
+    occupied_thresh = float(meta.get("occupied_thresh", OCCUPIED_THRESHOLD / 100))
+    free_thresh = float(meta.get("free_thresh", FREE_THRESHOLD / 100))
     p = pixels.astype(np.float64)
     occ = p / 255.0 if negate else (255.0 - p) / 255.0
     data = np.full(pixels.shape, UNKNOWN, np.int8)
@@ -118,7 +122,7 @@ def save_map(grid: OccupancyGrid, yaml_path: str | Path) -> Path:
     image_path = yaml_path.with_suffix(".pgm")
     pixels = np.full(grid.data.shape, 205, np.uint8)
     pixels[grid.data == FREE] = 254
-    pixels[grid.data >= 65] = 0
+    pixels[grid.data >= OCCUPIED_THRESHOLD] = 0
     if not cv2.imwrite(str(image_path), np.flipud(pixels)):
         raise MapFormatError(f"cannot write {image_path}")
     meta = {
@@ -126,8 +130,8 @@ def save_map(grid: OccupancyGrid, yaml_path: str | Path) -> Path:
         "resolution": float(grid.resolution),
         "origin": [float(grid.origin_x), float(grid.origin_y), float(grid.origin_yaw)],
         "negate": 0,
-        "occupied_thresh": 0.65,
-        "free_thresh": 0.196,
+        "occupied_thresh": OCCUPIED_THRESHOLD / 100,
+        "free_thresh": FREE_THRESHOLD / 100,
         "mode": "trinary",
     }
     yaml_path.write_text(yaml.safe_dump(meta, sort_keys=False))

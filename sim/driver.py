@@ -1,10 +1,11 @@
 """Simulated robots in real time on one shared world: a fleet in one process.
 
 `SimWorld` owns a `sim.world.World` and a physics thread that, every
-1/physics_hz s of wall time, steps the moving obstacles, integrates each
-robot's diff-drive kinematics under its `DriveLimits`, detects collisions and,
-at the LiDAR rate, casts every robot's scan. Robots are in `World.robots`, so
-each sees the others in its scans. Each robot is a `SimRobot`, a `Driver`.
+1/physics_hz s of wall time, advances the moving obstacles and every robot
+through the simulator core (`sim.core.step`: diff-drive kinematics under the
+robot's `DriveLimits`, contacts) and, at the LiDAR rate, casts every robot's
+scan. Robots are in `World.robots`, so each sees the others in its scans. Each
+robot is a `SimRobot`, a `Driver`.
 
 Odometry is ground truth (the simulated odom frame is the map frame, no drift).
 A robot that collides is stopped where it was just before the contact and
@@ -25,11 +26,13 @@ import numpy as np
 from common.grid import OccupancyGrid, empty_grid
 from common.robot import DriveLimits, LidarParams, ScanGeometry
 from robot_agent.drivers.base import Driver, GoalPose, OdomReading, SensorFrame
-from sim.kinematics import RobotState, step
+from sim import core as sim_core
+from sim.core import Body
+from sim.kinematics import RobotState
 from sim.lidar import Lidar
 from sim.scenarios.unix_maze import CASES, add_unexpected, make_scenario, plan_path
 from sim.shapes import border_walls
-from sim.world import World
+from sim.world import Contact, World
 
 log = logging.getLogger(__name__)
 
@@ -84,8 +87,7 @@ class SimRobot(Driver):
         self.limits = limits
         self._sim = sim
         self._goal = goal
-        self._state = RobotState(*start)
-        self._command = (0.0, 0.0)
+        self._body = Body(RobotState(*start), limits)
         self._agent_state = "idle"
         self._frame: SensorFrame | None = None
         self._frames_made = 0
@@ -111,7 +113,7 @@ class SimRobot(Driver):
 
     def apply(self, v: float, w: float, state: str) -> None:
         with self._sim.changed:
-            self._command = (float(v), float(w))
+            self._body.command = (float(v), float(w))
             self._agent_state = state
 
     def goal(self) -> GoalPose | None:
@@ -121,12 +123,12 @@ class SimRobot(Driver):
     @property
     def pose(self) -> Pose:
         with self._sim.changed:
-            return (self._state.x, self._state.y, self._state.yaw)
+            return self._body.pose
 
     @property
     def velocity(self) -> tuple[float, float]:
         with self._sim.changed:
-            return (self._state.v, self._state.w)
+            return (self._body.state.v, self._body.state.w)
 
     @property
     def collision(self) -> Collision | None:
@@ -138,37 +140,22 @@ class SimRobot(Driver):
             return list(self._trajectory)
 
     # -- physics (called by SimWorld with its lock held) -----------------------------------
-    def _advance(self, dt: float, now: float) -> None:
-        world = self._sim.world
-        if self._collision is None:
-            moved = step(self._state, *self._command, dt, self.limits)[-1]
-            occupied = world.occupancy(exclude_robot=self.robot_id)
-            if world.collides(moved.x, moved.y, moved.yaw, occupied):
-                self._collision = Collision(now, moved.x, moved.y, moved.yaw)
-                log.warning("robot %s collided at (%.2f, %.2f)", self.robot_id, moved.x, moved.y)
-                moved = RobotState(self._state.x, self._state.y, self._state.yaw)
-            self._state = moved
-        s = self._state
-        world.robots[self.robot_id] = (s.x, s.y, s.yaw)
+    def _collide(self, contact: Contact, now: float) -> None:
+        """Park the robot where it touched: it ignores commands from now on."""
+        self._collision = Collision(now, contact.x, contact.y, contact.yaw)
+        log.warning("robot %s collided at (%.2f, %.2f)", self.robot_id, contact.x, contact.y)
+
+    def _record(self, now: float) -> None:
+        s = self._body.state
         self._trajectory.append(TrajectoryPoint(now, s.x, s.y, s.yaw, s.v, s.w, self._agent_state))
 
     def _sense(self, now: float, lidar: Lidar, geometry: ScanGeometry) -> None:
-        world = self._sim.world
-        s = self._state
-        ranges = lidar.cast(
-            world.occupancy(exclude_robot=self.robot_id),
-            world.resolution,
-            world.origin,
-            s.x,
-            s.y,
-            s.yaw,
-            self._rng,
-        )
+        ranges = sim_core.scan(self._sim.world, lidar, self.robot_id, self._body.pose, self._rng)
         self._frame = SensorFrame(now, ranges, geometry, self._odom(now))
         self._frames_made += 1
 
     def _odom(self, now: float) -> OdomReading:
-        s = self._state
+        s = self._body.state
         return OdomReading(now, s.x, s.y, s.yaw, s.v, s.w)
 
 
@@ -194,11 +181,8 @@ class SimWorld:
         self.changed = threading.Condition()  # guards every robot; notified on each scan
         self.closed = False
         self._lidar = Lidar(lidar)
-        p = self._lidar.params
-        self._geometry = ScanGeometry(
-            p.angle_min, p.angle_max, p.angle_increment, p.range_min, p.range_max
-        )
-        self._scan_period = 1.0 / p.rate_hz
+        self._geometry = self._lidar.params.geometry
+        self._scan_period = 1.0 / self._lidar.params.rate_hz
         self._since_scan = self._scan_period  # the first step takes a scan
         limits = limits or DriveLimits()
         self.robots: dict[str, SimRobot] = {}
@@ -241,9 +225,11 @@ class SimWorld:
         """Advance everything by `dt` s, ending at robot time `now`; takes the scans due."""
         now = self.clock() if now is None else now
         with self.changed:
-            self.world.step(dt)
+            moving = {rid: r._body for rid, r in self.robots.items() if r._collision is None}
+            for robot_id, contact in sim_core.step(self.world, moving, dt).items():
+                self.robots[robot_id]._collide(contact, now)
             for robot in self.robots.values():
-                robot._advance(dt, now)
+                robot._record(now)
             self._since_scan += dt
             if self._since_scan >= self._scan_period:
                 # Keep the phase, but never owe more than one scan after a stall.

@@ -21,6 +21,7 @@ from typing import Protocol
 import numpy as np
 
 from common.costmap import CostmapParams
+from common.grid import OCCUPIED_THRESHOLD
 from common.gridpath import path_length
 from common.messages import Goal, LaserScan, Odometry
 from common.robot import DriveLimits, LidarParams
@@ -28,10 +29,12 @@ from services.costmap.stage import CostmapStage
 from services.inference.planners.base import LocalPlanner
 from services.inference.stage import InferenceStage
 from services.waypoint.stage import WaypointStage
-from sim.kinematics import RobotState, step
+from sim import core as sim_core
+from sim.core import Body
+from sim.kinematics import RobotState
 from sim.lidar import Lidar
 from sim.scenarios.unix_maze import Scenario, add_unexpected
-from sim.world import World
+from sim.world import Contact, World
 
 ROBOT_ID = "r1"
 
@@ -143,9 +146,7 @@ class ClosedLoop:
 
     def _messages(self, seq: int, t: float, occ: np.ndarray) -> tuple[LaserScan, Odometry]:
         r = self.robot
-        ranges = self.lidar.cast(
-            occ, self.world.resolution, self.world.origin, r.x, r.y, r.yaw, self.rng
-        )
+        ranges = sim_core.scan(self.world, self.lidar, ROBOT_ID, (r.x, r.y, r.yaw), self.rng, occ)
         scan = self.lidar.params.to_laserscan(ROBOT_ID, seq, t, ranges)
         odom = Odometry(robot_id=ROBOT_ID, seq=seq, stamp=t, x=r.x, y=r.y, yaw=r.yaw, v=r.v, w=r.w)
         return scan, odom
@@ -203,35 +204,26 @@ class ClosedLoop:
 
     def _drive(self, v_cmd: float, w_cmd: float, res: RunResult) -> bool:
         """Advance one tick; True when the run must stop (a collision with the map)."""
-        sub = 4
-        for s in step(self.robot, v_cmd, w_cmd, self.dt, self.limits, substeps=sub):
-            self.world.step(self.dt / sub)
-            hit = self._collision(s)
-            if hit is None:
-                self.robot = s
-                continue
-            res.collisions.append((s.x, s.y, hit))
-            self.robot = RobotState(self.robot.x, self.robot.y, self.robot.yaw)  # stopped
-            if hit == "map":
-                res.aborted = "map_collision"
-                return True
+        body = Body(self.robot, self.limits, (v_cmd, w_cmd))
+        contact = sim_core.step(self.world, {ROBOT_ID: body}, self.dt).get(ROBOT_ID)
+        self.robot = body.state
+        if contact is None:
             return False
+        hit = self._take_away_unexpected(contact)
+        res.collisions.append((contact.x, contact.y, hit))
+        if hit == "map":
+            res.aborted = "map_collision"
+            return True
         return False
 
-    def _collision(self, s: RobotState) -> str | None:
-        """What the footprint at ``s`` hits; an unexpected obstacle hit is removed (paper)."""
+    def _take_away_unexpected(self, contact: Contact) -> str:
+        """What was hit; an obstacle that is not in the map is removed (the paper's rule)."""
         world = self.world
-        for ob in list(world.obstacles):
-            if (
-                world.collides(s.x, s.y, s.yaw, occupied=np.zeros_like(world.static))
-                and math.hypot(ob.x - s.x, ob.y - s.y) < ob.radius + 0.3
-            ):
-                world.obstacles.remove(ob)
-                return "pedestrian"
-        if not world.collides(s.x, s.y, s.yaw, occupied=world.static):
-            return None
-        pristine = self._pristine >= 50
-        if world.collides(s.x, s.y, s.yaw, occupied=pristine):
+        if contact.kind == "obstacle":
+            world.obstacles.remove(contact.obstacle)
+            return "pedestrian"
+        pristine = self._pristine >= OCCUPIED_THRESHOLD
+        if world.collides(contact.x, contact.y, contact.yaw, occupied=pristine, discs=False):
             return "map"
         world.grid.data[:] = self._pristine  # the unexpected static box: take it away
         world.static = world.grid.occupied()

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
-from common.geometry import to_world_frame
+from common.geometry import to_robot_frame, to_world_frame
 from common.grid import OccupancyGrid
 from common.robot import Footprint
 
@@ -69,6 +70,18 @@ class MovingObstacle:
         else:
             self.x += (tx - self.x) / dist * move
             self.y += (ty - self.y) / dist * move
+
+
+@dataclass(frozen=True)
+class Contact:
+    """What a footprint at (x, y, yaw) touches: a moving obstacle (which one), the static
+    grid (or the outside of the map), or another robot's body."""
+
+    kind: Literal["obstacle", "static", "robot"]
+    x: float
+    y: float
+    yaw: float
+    obstacle: MovingObstacle | None = None
 
 
 class World:
@@ -164,6 +177,38 @@ class World:
             for ob in self.obstacles
         )
 
+    def contact(
+        self, x: float, y: float, yaw: float, margin: float = 0.0, robot_id: str | None = None
+    ) -> Contact | None:
+        """What the footprint at this pose, grown by ``margin``, touches first: a moving
+        obstacle (exactly, as a disc), then the static grid or the map's edge, then a robot
+        of ``self.robots`` other than ``robot_id``; None when nothing."""
+        fp_points, fp_r = self._grown_footprint(margin)
+        pts = to_world_frame(fp_points, x, y, yaw)
+        for ob in self.obstacles:
+            if math.hypot(ob.x - x, ob.y - y) < ob.radius + fp_r and self._disc_hits(ob, pts):
+                return Contact("obstacle", x, y, yaw, ob)
+        row, col = self.grid.world_to_cell(pts[:, 0], pts[:, 1])
+        if not self.grid.in_bounds(row, col).all() or self.static[row, col].any():
+            return Contact("static", x, y, yaw)
+        for rid, (ox, oy, oyaw) in self.robots.items():
+            if rid != robot_id and self._bodies_overlap(pts, (x, y, yaw), (ox, oy, oyaw), margin):
+                return Contact("robot", x, y, yaw)
+        return None
+
+    def _bodies_overlap(self, pts: np.ndarray, pose, other, margin: float) -> bool:
+        """Do the footprint points `pts` (grown by `margin`, at `pose`) and the footprint at
+        `other` overlap? Each body's points are tested inside the other's rectangle."""
+        fp = self.footprint
+        reach = fp.circumscribed_radius + self._grown_footprint(margin)[1]
+        if math.hypot(other[0] - pose[0], other[1] - pose[1]) > reach:
+            return False
+        grown = fp.grown(margin)
+        theirs = to_world_frame(self._fp_points, *other)
+        return _inside(pts, other, fp.length, fp.width) or _inside(
+            theirs, pose, grown.length, grown.width
+        )
+
     def _grown_footprint(self, margin: float) -> tuple[np.ndarray, float]:
         if margin not in self._grown:
             grown = self.footprint.grown(margin)
@@ -194,3 +239,9 @@ class World:
         ang = np.abs(np.angle(np.exp(1j * (np.arctan2(dy, dx) - yaw))))
         sel = (ang <= half_angle) & (d <= max_range)
         return float(d[sel].min()) if sel.any() else math.inf
+
+
+def _inside(points: np.ndarray, pose, length: float, width: float) -> bool:
+    """Is any world point inside the rectangle of `length` x `width` centred at `pose`?"""
+    local = to_robot_frame(points, *pose)
+    return bool(((np.abs(local[:, 0]) <= length / 2) & (np.abs(local[:, 1]) <= width / 2)).any())

@@ -77,3 +77,35 @@ def test_bad_settings_are_refused():
         FrameHistory(0, 0.2)
     with pytest.raises(ValueError, match="period > 0"):
         FrameHistory(2, 0.0)
+
+
+def test_before_the_first_state_the_oldest_newer_one_stands_in():
+    # The training env's rule too (stamps = step counts): states 2 steps apart, 3 stacked.
+    h = FrameHistory(3, 2)
+    assert _values(h.stack("r1", 0, _img(0))) == [0, 0, 0]
+    assert _values(h.stack("r1", 1, _img(1))) == [0, 0, 1]
+    assert _values(h.stack("r1", 2, _img(2))) == [0, 0, 2]
+    assert _values(h.stack("r1", 3, _img(3))) == [0, 1, 3]
+    assert _values(h.stack("r1", 4, _img(4))) == [0, 2, 4]
+    assert _values(h.stack("r1", 5, _img(5))) == [1, 3, 5]
+
+
+def test_the_training_env_stacks_with_the_serving_rule():
+    from training.env import PolarNavEnv
+
+    env = PolarNavEnv(split="eval", frame_stack=3, frame_gap=2)
+    history = FrameHistory(3, 2)
+    obs, _ = env.reset(seed=4)
+    singles = [env.last_state.image]
+    assert np.array_equal(obs, history.stack("x", 0, singles[0]))
+    for step in range(1, 6):
+        obs, *_ = env.step([0.2, 0.3])
+        singles.append(env.last_state.image)
+        expected = [singles[max(step - k, 0)] for k in (4, 2, 0)]
+        assert np.array_equal(obs, np.concatenate(expected, axis=0))
+
+
+def test_a_second_tick_half_a_period_in_stacks_the_first_state_not_itself_twice():
+    h = FrameHistory(2, 0.4)  # 0.2-s ticks, states 2 ticks apart: 9.8 s is not at hand
+    h.stack("r1", 10.0, _img(1))
+    assert _values(h.stack("r1", 10.2, _img(2))) == [1, 2]

@@ -8,7 +8,6 @@ goes through ``common.costmap.LayeredCostmap`` (static layer = the known map) an
 from __future__ import annotations
 
 import math
-from collections import deque
 from typing import Literal
 
 import gymnasium as gym
@@ -19,7 +18,10 @@ from common.costmap import CostmapGrid, CostmapParams, LayeredCostmap
 from common.geometry import distance_and_bearing
 from common.polar import StateBuilder, StateParams
 from common.robot import DriveLimits, LidarParams
-from sim.kinematics import RobotState, step
+from services.inference.frames import FrameHistory
+from sim import core as sim_core
+from sim.core import Body
+from sim.kinematics import RobotState
 from sim.lidar import Lidar
 from sim.scenarios.training import Episode, GeneratorParams, TrainingScenarioGenerator
 from training.reward import RewardParams, obstacle_proximity, reward, timeout_steps
@@ -91,8 +93,8 @@ class PolarNavEnv(gym.Env):
         self._seed = 0
         self._index = 0
         self.episode: Episode | None = None
-        # Every state of the stacked span; every frame_gap-th of them is stacked.
-        self._frames: deque = deque(maxlen=(p.frame_stack - 1) * p.frame_gap + 1)
+        # States stacked by step count: frame_gap steps apart, the first repeated at a reset.
+        self._frames = FrameHistory(p.frame_stack, p.frame_gap)
 
     # -- gymnasium API -------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -117,32 +119,24 @@ class PolarNavEnv(gym.Env):
         self.trajectory = [(self.robot.x, self.robot.y, self.robot.yaw, 0.0, 0.0)]
         self._place_robot()
         obs_frame, _ = self._observe()
-        self._frames.clear()
-        for _ in range(self._frames.maxlen):
-            self._frames.append(obs_frame)
-        return self._stacked(), self._info("running")
+        self._frames.forget(AGENT_ID)
+        return self._frames.stack(AGENT_ID, 0, obs_frame), self._info("running")
 
     def step(self, action):
         p = self.params
         ep = self.episode
         v_cmd, w_cmd = (float(a) for a in np.asarray(action, dtype=np.float64).reshape(2))
         d_old, b_old = self._goal_polar()
-        collided = False
-        sub = 4
-        for s in step(self.robot, v_cmd, w_cmd, p.dt, p.limits, substeps=sub):
-            self._place_robot()  # where the pedestrians see it during this substep
-            ep.world.step(p.dt / sub)
-            if ep.world.collides(s.x, s.y, s.yaw, margin=p.collision_margin):
-                collided = True
-                break
-            self.robot = s
+        body = Body(self.robot, p.limits, (v_cmd, w_cmd), p.collision_margin)
+        collided = bool(sim_core.step(ep.world, {AGENT_ID: body}, p.dt))
+        self.robot = body.state
         self.steps += 1
         self.trajectory.append(
             (self.robot.x, self.robot.y, self.robot.yaw, self.robot.v, self.robot.w)
         )
         self._place_robot()
         obs_frame, state = self._observe()
-        self._frames.append(obs_frame)
+        stacked = self._frames.stack(AGENT_ID, self.steps, obs_frame)
         d_new, b_new = self._goal_polar()
         reached = (not collided) and d_new <= p.reward.goal_tolerance
         prox = obstacle_proximity(self.last_costmap, self.robot.x, self.robot.y, p.reward)
@@ -158,7 +152,7 @@ class PolarNavEnv(gym.Env):
         if truncated:
             outcome = "timeout"
         terminated = outcome in ("collision", "goal", "lost_sight")
-        return self._stacked(), float(r), terminated, truncated, self._info(outcome)
+        return stacked, float(r), terminated, truncated, self._info(outcome)
 
     def render(self):
         from sim.render import render_env_frame
@@ -174,17 +168,8 @@ class PolarNavEnv(gym.Env):
         return distance_and_bearing(self.robot.x, self.robot.y, self.robot.yaw, wx, wy)
 
     def scan(self) -> np.ndarray:
-        world = self.episode.world
-        occ = world.occupancy(exclude_robot=AGENT_ID)
-        return self.lidar.cast(
-            occ,
-            world.resolution,
-            world.origin,
-            self.robot.x,
-            self.robot.y,
-            self.robot.yaw,
-            self.np_random,
-        )
+        pose = (self.robot.x, self.robot.y, self.robot.yaw)
+        return sim_core.scan(self.episode.world, self.lidar, AGENT_ID, pose, self.np_random)
 
     def believed_pose(self) -> tuple[float, float, float]:
         """Where the robot thinks it is: the true pose plus localisation noise, if any."""
@@ -214,9 +199,6 @@ class PolarNavEnv(gym.Env):
             ).astype(np.float32)
             return vec, state
         return state.image, state
-
-    def _stacked(self):
-        return np.concatenate(list(self._frames)[:: self.params.frame_gap], axis=0)
 
     def _info(self, outcome: str) -> dict:
         d, b = self._goal_polar()

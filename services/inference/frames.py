@@ -1,11 +1,13 @@
-"""Per-robot history of polar states, stacked as the policy was trained on them.
+"""Per-robot history of states, stacked: the one stacking rule of training and serving.
 
-A policy trained on ``frames`` states ``period`` seconds apart (the training env's
-control period times its ``frame_gap``) gets, for each robot, its newest state and the
-ones it saw about ``period``, ``2 * period``, ... seconds before, by the robot's own scan
-stamps. Where no state of that age is at hand (the robot's first tick, a gap in its
-stream, a restart) the next newer one stands in, as the training env repeats its first
-state at a reset: a policy never sees a stale past as if it were recent.
+A policy trained on ``frames`` states ``period`` apart gets, for each robot, its newest
+state and the ones it saw about ``period``, ``2 * period``, ... before, by the robot's own
+stamps: the edge stamps states with the robot's scan stamps and a period of the training
+env's control period times its ``frame_gap``; the training env itself stamps them with its
+step count and a period of ``frame_gap`` steps. Where no state of that age is at hand
+(the robot's first ticks, a gap in its stream, a restart) the oldest newer one stands in,
+so an episode's first state is repeated until there is a past: a policy never sees a
+stale past as if it were recent.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ class FrameHistory:
             seen.clear()
         chosen = [image]
         for k in range(1, self.frames):
-            past = self._nearest(seen, stamp - k * self.period)
+            past = self._pick(seen, stamp - k * self.period)
             chosen.append(chosen[-1] if past is None else past)
         seen.append((stamp, image))
         horizon = stamp - (self.frames - 1) * self.period - self.tolerance
@@ -48,11 +50,13 @@ class FrameHistory:
             seen.popleft()
         return np.concatenate(chosen[::-1], axis=0)
 
-    def _nearest(self, seen, when: float) -> np.ndarray | None:
+    def _pick(self, seen, when: float) -> np.ndarray | None:
+        """The state nearest to `when` within the tolerance, else the oldest newer one
+        (None: there is none, the newest stands in)."""
         best = min(seen, key=lambda f: abs(f[0] - when), default=None)
-        if best is None or abs(best[0] - when) > self.tolerance:
-            return None
-        return best[1]
+        if best is not None and abs(best[0] - when) <= self.tolerance:
+            return best[1]
+        return next((image for t, image in seen if t > when), None)
 
     def forget(self, robot_id: str) -> None:
         self._seen.pop(robot_id, None)

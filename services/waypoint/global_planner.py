@@ -27,11 +27,8 @@ from pydantic import BaseModel, Field
 from scipy.ndimage import uniform_filter1d
 
 from common.costmap import INSCRIBED, LETHAL, UNKNOWN, CostmapGrid, CostmapParams, inflate
-from common.grid import OccupancyGrid
+from common.grid import OCCUPIED_THRESHOLD, OccupancyGrid
 from common.gridpath import navfn_costs, shortest_path
-
-# Occupancy at or above which a static-map cell is lethal (as LayeredCostmap.static_layer).
-STATIC_LETHAL = 65
 
 PlanStatus = Literal[
     "ok", "no_path", "goal_blocked", "start_blocked", "start_outside_map", "goal_outside_map"
@@ -162,7 +159,7 @@ class GlobalPlanner:
         m = self.static_map
         if m is not None:
             return _Canvas(
-                m.data >= STATIC_LETHAL, m.data < 0, m.resolution, m.origin_x, m.origin_y
+                m.data >= OCCUPIED_THRESHOLD, m.data < 0, m.resolution, m.origin_x, m.origin_y
             )
         if local is None:
             raise ValueError("planning without a static map needs the local costmap")
