@@ -7,6 +7,7 @@ thread for the module; each test talks to it with robot sessions and robot ids o
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import queue
@@ -93,6 +94,7 @@ class FakeRobot:
             for topic in (Topic.ODOM, Topic.SCAN, Topic.GOAL)
         }
         self.stamps: dict[int, float] = {}  # seq -> stamp of each tick sent
+        self.next_seq = 0  # the seq of the next tick
         deadline = time.monotonic() + WAIT_S
         for publisher in self.publishers.values():
             assert wait_until(lambda p=publisher: p.matching_status.matching, deadline)
@@ -106,11 +108,30 @@ class FakeRobot:
             robot_id=self.robot_id, seq=seq, stamp=stamp, x=0.0, y=0.0, yaw=0.0, v=0.0, w=0.0
         )
 
-    def tick(self, seq: int) -> None:
+    def tick(self, seq: int | None = None) -> int:
+        """Send one tick (odometry + scan), the next seq unless given; its seq."""
+        seq = self.next_seq if seq is None else seq
+        self.next_seq = max(self.next_seq, seq + 1)
         odom = self.odometry(seq)
         self.stamps[seq] = odom.stamp
         self.put(Topic.ODOM, encode(odom))
         self.put(Topic.SCAN, encode(_scan(self.robot_id, seq, odom.stamp)))
+        return seq
+
+    def tick_until(self, condition, timeout_s: float = WAIT_S) -> bool:
+        """Tick every TICK_S, as a robot does, until `condition()` holds.
+
+        One tick alone may never be served: the edge ignores a robot's data until it has
+        seen the robot's liveliness token, and the token and the first tick race there
+        (a single tick once left the waypoint service without the robot for 5 s).
+        """
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self.tick()
+            if condition():
+                return True
+            time.sleep(TICK_S)
+        return condition()
 
     def goal(self) -> Goal:
         return Goal(robot_id=self.robot_id, stamp=0.0, x=3.0, y=0.0, goal_id=1)
@@ -118,16 +139,14 @@ class FakeRobot:
     def send_goal(self) -> None:
         self.put(Topic.GOAL, encode(self.goal()))
 
-    def drive(self, commands: int, first_seq: int = 0, goal: bool = True) -> list:
+    def drive(self, commands: int, goal: bool = True) -> list:
         """Tick until `commands` commands came back; their (key, command)s."""
         got: list[tuple[str, VelocityCommand]] = []
         deadline = time.monotonic() + WAIT_S
-        seq = first_seq
         while len(got) < commands and time.monotonic() < deadline:
             if goal:
                 self.send_goal()  # same goal_id: the waypoint stage plans once
-            self.tick(seq)
-            seq += 1
+            self.tick()
             try:
                 got.append(self.received.get(timeout=TICK_S))
             except queue.Empty:
@@ -221,12 +240,11 @@ def test_each_robot_chooses_its_planner_at_run_time(edge):
 def test_goal_command_sets_the_goal_of_a_connected_robot(edge):
     with _robot_session(edge) as session:
         robot = FakeRobot(session, "r5")
-        robot.tick(0)
-        assert wait_until(
-            lambda: "r5" in _health(session)["waypoint"]["robots"], time.monotonic() + WAIT_S
-        )
+        served = robot.tick_until(lambda: "r5" in _health(session)["waypoint"]["robots"])
+        assert served, _health(session)
+        assert robot.received.empty()  # served, but without a goal no command comes
         assert _cli(goal_command, "goal", "r5", "3.0", "0.0", "0.0", "--connect", edge) == 0
-        _, command = robot.drive(1, first_seq=1, goal=False)[0]
+        _, command = robot.drive(1, goal=False)[0]
         assert command.planner == "sp" and command.v > 0.0
 
 
@@ -249,13 +267,17 @@ def test_a_burst_of_scans_is_answered_latest_only(edge):
         session.declare_subscriber(
             keys.robot_key("r7", Topic.COSTMAP), lambda s: costmaps.put(decode(s.payload, Costmap))
         )
-        robot.tick(0)  # no goal: only costmaps come back
-        assert costmaps.get(timeout=WAIT_S).seq == 0
+        # No goal: only costmaps come back. Ticks until one is answered with nothing older
+        # still to come (the newest tick's own answer), so the burst's answers stand alone.
+        assert robot.tick_until(lambda: _drain(costmaps)[-1:] == [robot.next_seq - 1])
         before = _health(session)["costmap"]
-        for seq in range(1, 21):
-            robot.tick(seq)
+        first = robot.next_seq
+        burst = [_tick_payloads(robot, seq) for seq in range(first, first + 20)]  # encoded first
+        for odom, scan in burst:
+            robot.put(Topic.ODOM, odom)
+            robot.put(Topic.SCAN, scan)
         answered = []
-        while not answered or answered[-1] != 20:
+        while not answered or answered[-1] != first + 19:
             answered.append(costmaps.get(timeout=WAIT_S).seq)
         after = _health(session)["costmap"]
     assert len(answered) < 10, answered
@@ -263,6 +285,21 @@ def test_a_burst_of_scans_is_answered_latest_only(edge):
     # Every tick not answered was dropped and counted: as stale, or as halves left unpaired.
     dropped = sum(after[k] - before[k] for k in ("dropped_stale", "unpaired"))
     assert dropped >= 20 - len(answered), (answered, after)
+
+
+def _drain(costmaps: queue.Queue[Costmap], wait_s: float = TICK_S) -> list[int]:
+    """The seqs of the costmaps that came back within `wait_s` and since."""
+    seqs = []
+    with contextlib.suppress(queue.Empty):
+        seqs.append(costmaps.get(timeout=wait_s).seq)
+        while True:
+            seqs.append(costmaps.get_nowait().seq)
+    return seqs
+
+
+def _tick_payloads(robot: FakeRobot, seq: int) -> tuple[bytes, bytes]:
+    odom = robot.odometry(seq)
+    return encode(odom), encode(_scan(robot.robot_id, seq, odom.stamp))
 
 
 # --- the shared machinery, without a network ---
