@@ -24,6 +24,10 @@ from pydantic import BaseModel, ConfigDict, Field
 from common.geometry import rectangle_points
 from common.messages import LaserScan
 
+# The control period the planners are tuned and trained for, s (paper: 5 Hz): a scan, and
+# so a command, every 0.2 s.
+CONTROL_PERIOD_S = 0.2
+
 # A goal counts as reached within this distance of the robot's centre, m: where the
 # waypoint stage reports goal_reached and the agent's status says so.
 GOAL_TOLERANCE_M = 0.3
@@ -150,7 +154,7 @@ class LidarParams(BaseModel):
     fov: float = Field(2 * math.pi, gt=0, le=2 * math.pi, description="Field of view, rad.")
     range_min: float = Field(0.05, ge=0, description="Minimum range, m.")
     range_max: float = Field(8.0, gt=0, description="Maximum range, m; no return reads inf.")
-    rate_hz: float = Field(5.0, gt=0, description="Scan rate (paper: 5 Hz).")
+    rate_hz: float = Field(1.0 / CONTROL_PERIOD_S, gt=0, description="Scan rate, Hz.")
     range_noise_std: float = Field(0.0, ge=0, description="Gaussian range noise, m.")
 
     @property

@@ -39,13 +39,12 @@ from common.codec import MessageError, decode, encode
 from common.config import AgentZenohSettings, SacpSettings
 from common.messages import (
     Goal,
-    LaserScan,
     Odometry,
     Status,
     StatusState,
     VelocityCommand,
 )
-from common.robot import GOAL_TOLERANCE_M, RobotModel
+from common.robot import CONTROL_PERIOD_S, GOAL_TOLERANCE_M, RobotModel
 from common.stats import percentiles_ms
 from common.transport import is_connected, open_session_retrying
 from robot_agent.drivers.base import Driver, GoalPose, SensorFrame
@@ -89,7 +88,7 @@ class AgentSettings(SacpSettings):
         description="Robot id used when the command line gives none.",
     )
     rate_hz: float = Field(
-        5.0,
+        1.0 / CONTROL_PERIOD_S,
         gt=0,
         description="Sensor rate of the simulated LiDAR, Hz (paper: 5 Hz); commands answer "
         "scans, so it is the command rate too.",
@@ -302,7 +301,7 @@ class RobotAgent:
                 self._warn("bad_scan", f"robot {self.robot_id}: scan not sent: {err}")
 
     def _send_frame(self, frame: SensorFrame) -> None:
-        odom, g = frame.odom, frame.geometry
+        odom = frame.odom
         with self._lock:
             seq = self._seq
             self._seq += 1
@@ -316,19 +315,7 @@ class RobotAgent:
                 v=odom.v,
                 w=odom.w,
             )
-            scan_msg = LaserScan(
-                **header,
-                frame_id=g.frame_id,
-                angle_min=g.angle_min,
-                angle_max=g.angle_max,
-                angle_increment=g.angle_increment,
-                range_min=g.range_min,
-                range_max=g.range_max,
-                sensor_x=g.sensor_x,
-                sensor_y=g.sensor_y,
-                sensor_yaw=g.sensor_yaw,
-                ranges=frame.ranges,
-            )
+            scan_msg = frame.geometry.to_laserscan(self.robot_id, seq, frame.stamp, frame.ranges)
             # Registered before sending: the answer may come back before put() returns.
             self._sent[seq] = frame.stamp
             if len(self._sent) > SENT_SCANS_KEPT:

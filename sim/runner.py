@@ -24,7 +24,7 @@ from common.costmap import CostmapParams
 from common.grid import OCCUPIED_THRESHOLD
 from common.gridpath import path_length
 from common.messages import Goal, LaserScan, Odometry
-from common.robot import DriveLimits, LidarParams
+from common.robot import CONTROL_PERIOD_S, DriveLimits, LidarParams
 from services.costmap.stage import CostmapStage
 from services.inference.planners.base import LocalPlanner
 from services.inference.stage import InferenceStage
@@ -115,7 +115,7 @@ class ClosedLoop:
         scenario: Scenario,
         planner: LocalPlanner,
         seed: int = 0,
-        dt: float = 0.2,
+        dt: float = CONTROL_PERIOD_S,
         max_time: float = 120.0,
         limits: DriveLimits | None = None,
         lidar: LidarParams | None = None,

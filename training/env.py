@@ -17,7 +17,7 @@ from pydantic import BaseModel, Field
 from common.costmap import CostmapGrid, CostmapParams, LayeredCostmap
 from common.geometry import distance_and_bearing
 from common.polar import StateBuilder, StateParams
-from common.robot import DriveLimits, LidarParams
+from common.robot import CONTROL_PERIOD_S, DriveLimits, LidarParams
 from services.inference.frames import FrameHistory
 from sim import core as sim_core
 from sim.core import Body
@@ -37,7 +37,7 @@ class EnvParams(BaseModel):
     frame_gap: int = Field(
         1, ge=1, description="Control periods between stacked states (1: consecutive)."
     )
-    dt: float = Field(0.2, gt=0, description="Control period, s (paper: 0.2 s).")
+    dt: float = Field(CONTROL_PERIOD_S, gt=0, description="Control period, s.")
     split: Literal["train", "eval", "test"] = Field("train", description="Seed split.")
     family: str | None = Field(None, description="Draw only this family (None: the mix).")
     timeout_factor: float = Field(3.0, description="Cap = factor x path time at top speed.")

@@ -84,7 +84,7 @@ def run(args) -> dict:
         steps, t0 = 0, time.perf_counter()
         while time.perf_counter() - t0 < 3.0:
             for e in envs:
-                _, _, term, trunc, _ = e.step(rng.uniform([-0.3, -1.2], [0.5, 1.2]))
+                _, _, term, trunc, _ = e.step(rng.uniform(e.action_space.low, e.action_space.high))
                 steps += 1
                 if term or trunc:
                     e.reset()

@@ -11,6 +11,8 @@ from rich.console import Console
 from rich.progress import track
 from rich.table import Table
 
+from common.robot import CONTROL_PERIOD_S
+
 
 def register(sub) -> None:
     p = sub.add_parser("scenarios", help="run C1-C4 in closed loop (paper's Table IV)")
@@ -32,7 +34,7 @@ def register(sub) -> None:
 
 
 def summarise(results) -> dict:
-    ms = [r.metrics(0.2) for r in results]
+    ms = [r.metrics(CONTROL_PERIOD_S) for r in results]
     done = [m for m in ms if m["aborted"] is None]  # as the paper: means over non-aborted runs
     mean = lambda k, rows: float(np.mean([m[k] for m in rows])) if rows else None  # noqa: E731
     return {
