@@ -359,13 +359,14 @@ def test_frame_gap_stacks_states_that_many_periods_apart():
 
 
 def test_a_policy_trained_on_gapped_states_is_evaluated_and_served_on_them():
-    from services.inference.policy import stacking
+    from services.inference.policy import NetworkConfig
 
-    meta = {"frame_stack": 2, "config": {"env": {"dt": 0.2, "frame_gap": 3}}}
-    assert env_params_for(meta).frame_gap == 3
-    frames, period = stacking(meta)
-    assert frames == 2 and period == pytest.approx(0.6)  # what deployment stacks
-    assert stacking({"frame_stack": 2, "config": {"env": {"dt": 0.2}}})[1] == pytest.approx(0.2)
+    trained = EnvParams(frame_stack=2, frame_gap=3)
+    net = NetworkConfig(obs_shape=PolarNavEnv(trained).observation_space.shape)
+    meta = net.policy_meta(trained.state, trained.frame_stack, trained.frame_gap, trained.dt)
+    evaluated = env_params_for(meta)
+    assert (evaluated.frame_stack, evaluated.frame_gap) == (2, 3)
+    assert meta.stack_period == pytest.approx(3 * trained.dt)  # what deployment stacks
 
 
 def test_lidar_observation_is_the_normalised_scan_and_the_waypoint():

@@ -254,11 +254,14 @@ def test_a_missing_policy_names_the_path_and_how_to_train_one(tmp_path):
 def test_sac_plans_every_robot_of_a_batch_in_one_forward_pass(tmp_path):
     import torch
 
+    from common.polar import StateParams
     from services.inference.policy import NetworkConfig, PolicyNetwork, policy_blob
 
     torch.manual_seed(0)
     path = tmp_path / "policy.pt"
-    torch.save(policy_blob(PolicyNetwork(NetworkConfig()), meta={}), path)
+    net = NetworkConfig()
+    meta = net.policy_meta(StateParams(), frame_stack=1, frame_gap=1, dt=0.2)
+    torch.save(policy_blob(PolicyNetwork(net), meta, training={}), path)
     planner = make_planner("sac", policy_path=path)
     batch_sizes: list[int] = []
     planner.policy.network.register_forward_hook(
@@ -276,12 +279,14 @@ def test_sac_plans_every_robot_of_a_batch_in_one_forward_pass(tmp_path):
 def test_sac_on_stacked_states_sees_each_robots_own_previous_state(tmp_path):
     import torch
 
+    from common.polar import StateParams
     from services.inference.policy import NetworkConfig, PolicyNetwork, policy_blob
 
     torch.manual_seed(0)
     path = tmp_path / "policy.pt"
-    net = PolicyNetwork(NetworkConfig(obs_shape=(4, 32, 32)))
-    torch.save(policy_blob(net, meta={"frame_stack": 2, "config": {"env": {"dt": 0.2}}}), path)
+    net = NetworkConfig(obs_shape=(4, 32, 32))
+    meta = net.policy_meta(StateParams(), frame_stack=2, frame_gap=1, dt=0.2)
+    torch.save(policy_blob(PolicyNetwork(net), meta, training={}), path)
     planner = make_planner("sac", policy_path=path)
     stage = InferenceStage({"sac": planner}, "sac")
 
@@ -310,14 +315,18 @@ def test_sac_on_stacked_states_sees_each_robots_own_previous_state(tmp_path):
 
 
 def test_a_policy_whose_input_is_not_the_stacked_state_is_refused(tmp_path):
+    from dataclasses import asdict
+
     import torch
 
-    from services.inference.policy import NetworkConfig, PolicyNetwork, policy_blob
+    from services.inference.policy import NetworkConfig, PolicyNetwork
 
+    # A file of the form that stored the input shape beside the stacking (the shipped one's).
     path = tmp_path / "policy.pt"
-    net = PolicyNetwork(NetworkConfig(obs_shape=(4, 32, 32)))
-    torch.save(policy_blob(net, meta={"frame_stack": 3}), path)
-    with pytest.raises(ValueError, match=r"policy expects \(4, 32, 32\), state is 3 x"):
+    net = NetworkConfig(obs_shape=(4, 32, 32))
+    blob = {"policy": PolicyNetwork(net).state_dict(), "network_config": asdict(net)}
+    torch.save(blob | {"meta": {"frame_stack": 3}}, path)
+    with pytest.raises(ValueError, match=r"obs_shape \(4, 32, 32\) is not .*: 3 x \(2, 32, 32\)"):
         make_planner("sac", policy_path=path)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import re
 import signal
 import subprocess
 import sys
@@ -14,6 +15,7 @@ import pytest
 import torch
 
 from common.host import cpu_model
+from common.polar import StateParams
 from services.inference.policy import NetworkConfig, SACPolicy, policy_blob
 from training.agent import AgentConfig, SACAgent
 from training.augment import random_shift
@@ -26,6 +28,7 @@ from training.evaluate import (
     wilson_interval,
 )
 from training.presets import preset
+from training.record import read_recorded_policy
 from training.replay import NStepAccumulator, ReplayBuffer
 from training.train import Trainer
 
@@ -111,7 +114,8 @@ def test_checkpoint_round_trip_gives_identical_actions(tmp_path, own_actor_encod
     for _ in range(3):
         agent.update(_batch())
     path = tmp_path / "policy.pt"
-    torch.save(policy_blob(agent.policy_network(), {"state": {}}), path)
+    meta = TINY_NET.policy_meta(StateParams(), frame_stack=1, frame_gap=1, dt=0.2)
+    torch.save(policy_blob(agent.policy_network(), meta, {}), path)
     policy = SACPolicy.load(path, "cpu")
     obs = _batch(16)["obs"].numpy()
     expected = agent.act(obs, sample=False)
@@ -175,7 +179,7 @@ def test_short_training_run_beats_random_policy(tmp_path):
     cfg = _tiny_config(60, demo_episodes=30, bc_pretrain_updates=300, random_episodes=2)
     trainer = Trainer(cfg, tmp_path / "run", seed=3)
     trainer.run()
-    params = env_params_for(trainer.meta()).model_copy(update={"family": "open"})
+    params = env_params_for(trainer.policy_meta).model_copy(update={"family": "open"})
     policy = SACPolicy.load(tmp_path / "run" / "policy.pt", "cpu")
     trained = run_episodes(policy_actor(policy), 30, seed=11, params=params, num_envs=6)
     rng = np.random.default_rng(0)
@@ -257,20 +261,20 @@ def test_a_run_records_each_machine_it_trained_on(tmp_path):
     cfg = _tiny_config(4, demo_episodes=0, bc_pretrain_updates=0, random_episodes=8)
     first = Trainer(cfg, tmp_path / "run", seed=1)
     first.run()
-    (here,) = SACPolicy.load(tmp_path / "run" / "policy.pt", "cpu").meta["machines"]
-    assert here["cpu"] == cpu_model() and here["torch"] == torch.__version__
-    assert here["conv_precision"] == ("bf16" if first.agent.bf16 else "fp32")
+    (here,) = read_recorded_policy(tmp_path / "run" / "policy.pt").record.machines
+    assert here.cpu == cpu_model() and here.torch == torch.__version__
+    assert here.conv_precision == ("bf16" if first.agent.bf16 else "fp32")
     resumed = Trainer(replace(cfg, episodes=6), tmp_path / "run", seed=1)
     resumed.run(resume=True)
-    assert resumed.meta()["machines"] == [here]  # the same machine is listed once
+    assert resumed.record().machines == [here]  # the same machine is listed once
     # The checkpoint as another host would have left it: this machine comes after it.
     ckpt = torch.load(resumed.ckpt_path, weights_only=False)
-    ckpt["machines"] = [here | {"cpu": "another CPU", "conv_precision": "bf16"}]
+    ckpt["machines"] = [here.model_dump() | {"cpu": "another CPU", "conv_precision": "bf16"}]
     torch.save(ckpt, resumed.ckpt_path)
     moved = Trainer(replace(cfg, episodes=8), tmp_path / "run", seed=1)
     moved.run(resume=True)
-    machines = SACPolicy.load(tmp_path / "run" / "policy.pt", "cpu").meta["machines"]
-    assert [m["cpu"] for m in machines] == ["another CPU", cpu_model()]
+    machines = read_recorded_policy(tmp_path / "run" / "policy.pt").record.machines
+    assert [m.cpu for m in machines] == ["another CPU", cpu_model()]
 
 
 def test_a_buffer_of_some_fields_stores_and_samples_only_those(tmp_path):
@@ -435,3 +439,19 @@ def test_a_checkpoint_writes_the_served_and_the_live_policy(tmp_path):
     # Each checkpoint's served policy is kept besides, named by its episode.
     kept = SACPolicy.load(tmp_path / "run" / "snapshots" / "policy-e00000.pt", "cpu")
     np.testing.assert_array_equal(kept.act(obs), served)
+    # Tensors and plain data only, the run's record and the served states typed in them.
+    torch.load(tmp_path / "run" / "policy.pt", weights_only=True)
+    saved = read_recorded_policy(tmp_path / "run" / "policy.pt")
+    assert saved.record == trainer.record() and saved.meta == trainer.policy_meta
+    assert saved.meta.obs_shape == trainer.envs[0].observation_space.shape
+
+
+def test_a_run_whose_network_input_is_not_the_envs_stacked_state_is_refused(tmp_path):
+    cfg = _tiny_config(2)
+    one_state = (2, *cfg.agent.network.obs_shape[1:])
+    net = replace(cfg.agent.network, obs_shape=one_state)  # edge-cpu stacks two states
+    with pytest.raises(
+        ValueError, match=re.escape(f"network input {one_state} is not the stacked")
+    ):
+        Trainer(replace(cfg, agent=replace(cfg.agent, network=net)), tmp_path / "run", seed=0)
+    assert not (tmp_path / "run").exists()

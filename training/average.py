@@ -15,42 +15,55 @@ from pathlib import Path
 
 import torch
 
-from services.inference.policy import stacking
+from training.record import AveragedSource, RecordedPolicy, read_recorded_policy
 
-# What must be equal for two checkpoints to count as the same run's (the
-# stacked states are compared through `stacking`, which fills in the defaults).
-SAME_RUN_META = ("seed", "algo", "obs", "state")
+# What must be equal in two policies' records for them to be one run's (their states and
+# stacking are compared too, in their PolicyMeta).
+SAME_RUN_RECORD = ("seed", "algo")
 
 
-def average_policies(paths: Sequence[Path]) -> dict:
-    """The policy blob whose weights are the mean of `paths`' (meta of the newest one)."""
+def average_policies(paths: Sequence[Path]) -> RecordedPolicy:
+    """The policy whose weights are the mean of ``paths``' (the record of the newest one,
+    with the policies it averages)."""
     if len(paths) < 2:
         raise ValueError("averaging needs at least two policies")
-    blobs = [torch.load(Path(p), map_location="cpu", weights_only=False) for p in paths]
-    first = blobs[0]
-    for path, blob in zip(paths[1:], blobs[1:], strict=True):
-        if blob["network_config"] != first["network_config"]:
-            raise ValueError(f"{path}: another network than {paths[0]}")
-        for key in SAME_RUN_META:
-            if blob["meta"].get(key) != first["meta"].get(key):
-                raise ValueError(f"{path}: another run than {paths[0]} (meta {key!r} differs)")
-        if stacking(blob["meta"]) != stacking(first["meta"]):
-            raise ValueError(f"{path}: another run than {paths[0]} (states stacked otherwise)")
-        if blob["policy"].keys() != first["policy"].keys():
-            raise ValueError(f"{path}: other parameters than {paths[0]}")
+    policies = [read_recorded_policy(p) for p in paths]
+    first = policies[0]
+    for path, policy in zip(paths[1:], policies[1:], strict=True):
+        _check_same_run(path, policy, paths[0], first)
     weights = {}
-    for name, tensor in first["policy"].items():
-        stack = [b["policy"][name] for b in blobs]
+    for name, tensor in first.weights.items():
+        stack = [p.weights[name] for p in policies]
         if tensor.is_floating_point():
             weights[name] = (sum(t.double() for t in stack) / len(stack)).to(tensor.dtype)
         elif all(torch.equal(t, tensor) for t in stack):
             weights[name] = tensor  # counters and the like: equal, or no average exists
         else:
             raise ValueError(f"{name}: integer buffers differ, cannot average")
-    newest = max(blobs, key=lambda b: b["meta"].get("updates", 0))
-    meta = dict(newest["meta"])
-    meta["averaged_from"] = [
-        {"path": str(p), **{k: b["meta"].get(k) for k in ("episodes", "updates", "wall_s")}}
-        for p, b in zip(paths, blobs, strict=True)
+    newest = max(policies, key=lambda p: p.record.updates)
+    sources = [
+        AveragedSource(
+            path=str(path),
+            episodes=p.record.episodes,
+            updates=p.record.updates,
+            wall_s=p.record.wall_s,
+        )
+        for path, p in zip(paths, policies, strict=True)
     ]
-    return {"policy": weights, "network_config": first["network_config"], "meta": meta}
+    record = newest.record.model_copy(update={"averaged_from": sources})
+    return RecordedPolicy(weights, first.meta, record)
+
+
+def _check_same_run(path: Path, policy: RecordedPolicy, first_path: Path, first: RecordedPolicy):
+    a, b = policy.meta, first.meta
+    if (a.network, a.action_low, a.action_high) != (b.network, b.action_low, b.action_high):
+        raise ValueError(f"{path}: another network than {first_path}")
+    for key in SAME_RUN_RECORD:
+        if getattr(policy.record, key) != getattr(first.record, key):
+            raise ValueError(f"{path}: another run than {first_path} (record {key!r} differs)")
+    if a.state != b.state:
+        raise ValueError(f"{path}: another run than {first_path} (its state differs)")
+    if (a.frame_stack, a.stack_period) != (b.frame_stack, b.stack_period):
+        raise ValueError(f"{path}: another run than {first_path} (states stacked otherwise)")
+    if policy.weights.keys() != first.weights.keys():
+        raise ValueError(f"{path}: other parameters than {first_path}")

@@ -12,8 +12,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from common.polar import StateParams
-from services.inference.policy import frame_gap, stacking
+from services.inference.checkpoint import PolicyMeta
 from training.env import OUTCOMES, EnvParams, PolarNavEnv
 
 Z95 = 1.959963984540054
@@ -41,17 +40,14 @@ def rates(outcomes: list[str]) -> dict:
     return out
 
 
-def env_params_for(meta: dict | None, split: str = "eval") -> EnvParams:
-    """The env a policy was trained for (its state format), on the given seed split."""
+def env_params_for(meta: PolicyMeta | None, split: str = "eval") -> EnvParams:
+    """The env a policy was trained for (its states, stacked as trained), on the given
+    seed split; the default env where there is no policy."""
     params = EnvParams(split=split)
-    if meta and "state" in meta:
-        params = params.model_copy(update={"state": StateParams(**meta["state"])})
-    if meta and meta.get("obs"):
-        params = params.model_copy(update={"obs": meta["obs"]})
-    if meta:
-        stack = {"frame_stack": stacking(meta)[0], "frame_gap": frame_gap(meta)}
-        params = params.model_copy(update=stack)
-    return params
+    if meta is None:
+        return params
+    stacked = {"frame_stack": meta.frame_stack, "frame_gap": meta.frame_gap, "dt": meta.dt}
+    return params.model_copy(update={"obs": meta.state.kind, "state": meta.state, **stacked})
 
 
 def run_episodes(

@@ -7,7 +7,16 @@ import shlex
 import shutil
 from pathlib import Path
 
-from services.inference.policy import SACPolicy, stacking
+from services.inference.checkpoint import PolicyMeta
+from training.demos import ExpertParams
+from training.presets import TrainConfig
+from training.record import (
+    UNRECORDED,
+    AveragedSource,
+    Machine,
+    TrainingRecord,
+    read_recorded_policy,
+)
 
 FAMILY_ORDER = ("open", "doorway", "tight_turn", "obstacle_in_way", "moving_obstacle")
 
@@ -20,13 +29,13 @@ def _row(name: str, r: dict) -> str:
     return f"| {name} | {r['episodes']} | " + " | ".join(cells) + " |"
 
 
-def _machine(m: dict) -> str:
-    if "cpus" not in m:  # a run resumed from a checkpoint that did not record it
-        return m.get("cpu", "not recorded")
-    layout = ", channels-last" if m.get("channels_last") else ""
+def _machine(m: Machine) -> str:
+    if m.cpus is None:  # a run resumed from a checkpoint that did not record it
+        return m.cpu
+    layout = ", channels-last" if m.channels_last else ""
     return (
-        f"{m['cpu']} ({m['cpus']} CPUs, {m['torch_threads']} torch threads, {m['device']}; "
-        f"{m['conv_precision']} convolutions{layout}; torch {m['torch']})"
+        f"{m.cpu} ({m.cpus} CPUs, {m.torch_threads} torch threads, {m.device}; "
+        f"{m.conv_precision} convolutions{layout}; torch {m.torch})"
     )
 
 
@@ -46,92 +55,19 @@ def eval_table(rep: dict) -> str:
 def write_model_card(
     policy_path: Path, run_dir: Path, eval_json: Path, out_md: Path, command: str, extra: str = ""
 ) -> None:
-    policy = SACPolicy.load(policy_path, "cpu")
-    meta = policy.meta
+    policy = read_recorded_policy(policy_path)
+    if policy.record.config is None:
+        raise ValueError(f"{policy_path}: no training config recorded, nothing to describe")
     rep = json.loads(eval_json.read_text())
     curve = run_dir / "learning_curve.png"
     curve_name = out_md.with_suffix(".curve.png").name
     if curve.exists():
         shutil.copyfile(curve, out_md.parent / curve_name)
-    cfg = meta.get("config", {})
-    agent = cfg.get("agent", {})
-    net = agent.get("network", {})
-    conv = f"convs strides {net.get('conv_strides')} x {net.get('conv_filters')} filters"
-    mlp = (
-        f"{net.get('feature_dim')} features, MLPs {net.get('mlp_layers')} x {net.get('hidden_dim')}"
-    )
-    algo = (
-        f"{agent.get('algo')} (K={agent.get('k_aug')} target / M={agent.get('m_aug')} Q "
-        f"augmentations, shift ±{agent.get('pad')} px)"
-    )
-    demos = (
-        f"{cfg.get('demo_episodes')} episodes of the shortest-path planner, BC "
-        f"pre-training {cfg.get('bc_pretrain_updates')} updates, BC term weight "
-        f"{agent.get('bc_weight')} decaying over {agent.get('bc_decay_updates')} updates"
-        f" to {agent.get('bc_floor', 0.0)}"
-    )
-    labels = (
-        f"{cfg.get('expert_label_prob', 0.0):.0%} of visited states labelled with the "
-        f"shortest-path planner's action (DAgger); lasting Q-filtered BC term weight "
-        f"{agent.get('bc_filtered_weight', 0.0)}; critic-only warm-up "
-        f"{agent.get('critic_warmup_updates', 0)} updates"
-    )
-    expert = cfg.get("expert", {})
-    parts = []
-    if expert.get("keep_left", 0.0) > 0:
-        parts.append(f"passes on the left (keep_left {expert['keep_left']})")
-    if expert.get("predict_s", 0.0) > 0:
-        parts.append(
-            f"waits while its next {expert.get('yield_distance', 1.5)} m cross a pedestrian's "
-            f"coming {expert['predict_s']} s"
-        )
-    teacher = "; ".join(parts) or "the plain shortest path"
-    ema = agent.get("served_ema", 0.0)
-    served = f"EMA of the actor's weights, rate {ema} per actor step" if ema else "the live actor"
-    if averaged := meta.get("averaged_from"):
-        at = ", ".join(str(a["episodes"]) for a in averaged)
-        served += (
-            f"; then the mean of {len(averaged)} checkpoints' served policies (episodes {at}; "
-            "`sacplanner average`)"
-        )
-    state = meta.get("state", {})
-    weights = cfg.get("env", {}).get("generator", {}).get("family_weights", {})
-    mix = ", ".join(f"{k} {v:g}" for k, v in weights.items())
-    machine = "; then ".join(map(_machine, meta.get("machines", []))) or "not recorded"
     eval_cmd = (
         f"sacplanner eval --policy {policy_path.as_posix()} "
         f"--episodes {rep['overall']['episodes']} --seed {rep['seed']}"
     )
-    rows = [
-        ("preset", f"{_preset_name(cfg, command)} (`training/presets.py`)"),
-        ("algorithm", algo),
-        ("seed", meta.get("seed")),
-        (
-            "state",
-            f"polar {net.get('obs_shape')} (channels, angle rows, range columns), "
-            f"{state.get('max_range', 4.0)} m, inflated costs at gamma "
-            f"{state.get('cost_gamma', 1.0)}" + _stacking(*stacking(meta)),
-        ),
-        ("network", f"{conv}, {mlp}"),
-        (
-            "actor encoder",
-            "its own, trained by the actor loss and the BC terms"
-            if agent.get("actor_encoder")
-            else "the critic's, features detached (the paper's DrQ)",
-        ),
-        ("episodes", f"{meta.get('episodes')} (demos included)"),
-        ("environment steps", meta.get("env_steps")),
-        ("gradient updates", meta.get("updates")),
-        ("training wall time", f"{meta.get('wall_s', 0) / 60:.1f} min"),
-        ("machine", machine),
-        ("n-step / lock-step envs", f"{cfg.get('n_step')} / {cfg.get('num_envs')}"),
-        ("demonstrations", demos),
-        ("expert labels", labels),
-        ("teacher", teacher),
-        ("served weights", served),
-        ("training family mix", mix),
-        ("temperature floor", agent.get("alpha_min")),
-    ]
+    rows = _run_rows(policy.meta, policy.record, policy.record.config, command)
     table = "\n".join(["| | |", "|---|---|"] + [f"| {k} | {v} |" for k, v in rows])
     text = "\n\n".join(
         [
@@ -153,15 +89,98 @@ def write_model_card(
     out_md.write_text(text + "\n")
 
 
-def _preset_name(cfg: dict, command: str) -> str:
-    """The run's preset: its meta's (runs since the name was recorded), else the command's."""
-    if cfg.get("name"):
-        return cfg["name"]
-    words = shlex.split(command)
-    return words[words.index("--preset") + 1] if "--preset" in words[:-1] else "unrecorded"
+def _run_rows(
+    meta: PolicyMeta, record: TrainingRecord, cfg: TrainConfig, command: str
+) -> list[tuple[str, object]]:
+    """The card's table: what the run was, then how it was taught and what is served."""
+    agent, net, state = cfg.agent, meta.network, meta.state
+    axes = "angle rows, range columns" if state.kind == "polar" else "rows, columns"
+    return [
+        ("preset", f"{_preset_name(cfg, command)} (`training/presets.py`)"),
+        (
+            "algorithm",
+            f"{agent.algo} (K={agent.k_aug} target / M={agent.m_aug} Q augmentations, "
+            f"shift ±{agent.pad} px)",
+        ),
+        ("seed", record.seed),
+        (
+            "state",
+            f"{state.kind} {list(meta.obs_shape)} (channels, {axes}), {state.max_range} m, "
+            f"inflated costs at gamma {state.cost_gamma}" + _stacking(meta),
+        ),
+        (
+            "network",
+            f"convs strides {list(net.conv_strides)} x {net.conv_filters} filters, "
+            f"{net.feature_dim} features, MLPs {net.mlp_layers} x {net.hidden_dim}",
+        ),
+        (
+            "actor encoder",
+            "its own, trained by the actor loss and the BC terms"
+            if agent.actor_encoder
+            else "the critic's, features detached (the paper's DrQ)",
+        ),
+        ("episodes", f"{record.episodes} (demos included)"),
+        ("environment steps", record.env_steps),
+        ("gradient updates", record.updates),
+        ("training wall time", f"{record.wall_s / 60:.1f} min"),
+        ("machine", "; then ".join(map(_machine, record.machines)) or "not recorded"),
+        ("n-step / lock-step envs", f"{cfg.n_step} / {cfg.num_envs}"),
+        (
+            "demonstrations",
+            f"{cfg.demo_episodes} episodes of the shortest-path planner, BC pre-training "
+            f"{cfg.bc_pretrain_updates} updates, BC term weight {agent.bc_weight} decaying "
+            f"over {agent.bc_decay_updates} updates to {agent.bc_floor}",
+        ),
+        (
+            "expert labels",
+            f"{cfg.expert_label_prob:.0%} of visited states labelled with the shortest-path "
+            f"planner's action (DAgger); lasting Q-filtered BC term weight "
+            f"{agent.bc_filtered_weight}; critic-only warm-up {agent.critic_warmup_updates} "
+            "updates",
+        ),
+        ("teacher", _teacher(cfg.expert)),
+        ("served weights", _served(agent.served_ema, record.averaged_from)),
+        (
+            "training family mix",
+            ", ".join(f"{k} {v:g}" for k, v in cfg.env.generator.family_weights.items()),
+        ),
+        ("temperature floor", agent.alpha_min),
+    ]
 
 
-def _stacking(frames: int, period: float) -> str:
-    if frames <= 1:
+def _teacher(expert: ExpertParams) -> str:
+    parts = []
+    if expert.keep_left > 0:
+        parts.append(f"passes on the left (keep_left {expert.keep_left})")
+    if expert.predict_s > 0:
+        parts.append(
+            f"waits while its next {expert.yield_distance} m cross a pedestrian's "
+            f"coming {expert.predict_s} s"
+        )
+    return "; ".join(parts) or "the plain shortest path"
+
+
+def _served(ema: float, averaged: list[AveragedSource]) -> str:
+    served = f"EMA of the actor's weights, rate {ema} per actor step" if ema else "the live actor"
+    if averaged:
+        at = ", ".join(str(a.episodes) for a in averaged)
+        served += (
+            f"; then the mean of {len(averaged)} checkpoints' served policies (episodes {at}; "
+            "`sacplanner average`)"
+        )
+    return served
+
+
+def _preset_name(cfg: TrainConfig, command: str) -> str:
+    """The run's preset: its config's (runs since the name was recorded), else the
+    command's (its ``#`` comment lines skipped)."""
+    if cfg.name != UNRECORDED:
+        return cfg.name
+    words = shlex.split(command, comments=True)
+    return words[words.index("--preset") + 1] if "--preset" in words[:-1] else UNRECORDED
+
+
+def _stacking(meta: PolicyMeta) -> str:
+    if meta.frame_stack <= 1:
         return "; one state per step, as the paper"
-    return f"; {frames} states {period:g} s apart stacked on the channels"
+    return f"; {meta.frame_stack} states {meta.stack_period:g} s apart stacked on the channels"

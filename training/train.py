@@ -9,7 +9,6 @@ import logging
 import os
 import pickle
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +20,7 @@ from training.agent import SACAgent
 from training.demos import Expert
 from training.env import PolarNavEnv
 from training.presets import TrainConfig
+from training.record import Machine, TrainingRecord, served_meta
 from training.replay import NStepAccumulator, ReplayBuffer
 
 log = logging.getLogger(__name__)
@@ -54,17 +54,17 @@ def atomic_save(obj, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def training_machine(agent: SACAgent, device: torch.device) -> dict:
-    """Where a run (or a resumed part of it) trained, and in which precision."""
-    return {
-        "cpu": cpu_model(),
-        "cpus": os.cpu_count(),
-        "torch_threads": torch.get_num_threads(),
-        "torch": torch.__version__,
-        "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
-        "conv_precision": "bf16" if agent.bf16 else "fp32",
-        "channels_last": agent.channels_last,
-    }
+def training_machine(agent: SACAgent, device: torch.device) -> Machine:
+    """Where a run (or a resumed part of it) trains, and in which precision."""
+    return Machine(
+        cpu=cpu_model(),
+        cpus=os.cpu_count(),
+        torch_threads=torch.get_num_threads(),
+        torch=torch.__version__,
+        device=torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
+        conv_precision="bf16" if agent.bf16 else "fp32",
+        channels_last=agent.channels_last,
+    )
 
 
 class Trainer:
@@ -73,6 +73,9 @@ class Trainer:
         self.device = torch.device(device)
         if self.device.type == "cpu":
             torch.set_num_threads(cfg.threads)
+        # What is served, checked first: a network whose input is not the env's stacked
+        # state would fail only at its first forward pass.
+        self.policy_meta = served_meta(cfg)
         self.out.mkdir(parents=True, exist_ok=True)
         self.agent = SACAgent(cfg.agent, self.device, seed)
         self.machines = [training_machine(self.agent, self.device)]
@@ -134,16 +137,17 @@ class Trainer:
             "env_index": [env._index for env in self.envs],
             "torch_rng": torch.get_rng_state(),
             "csv_rows": self._csv_rows,
-            "machines": self.machines,
+            "machines": [m.model_dump() for m in self.machines],
         }
         atomic_save(state, self.ckpt_path)
-        served = policy_blob(self.agent.policy_network(), self.meta())
+        record = self.record().model_dump(mode="json")
+        served = policy_blob(self.agent.policy_network(), self.policy_meta, record)
         atomic_save(served, self.out / "policy.pt")
         # Every checkpoint's served policy stays, for `sacplanner average` (after the
         # checkpoint: a resumed run never finds a snapshot newer than where it resumes).
         atomic_save(served, self.out / "snapshots" / f"policy-e{self.episodes:05d}.pt")
         if self.agent.served is not None:  # the live actor too, to measure what the EMA buys
-            live = policy_blob(self.agent.policy_network(live=True), self.meta())
+            live = policy_blob(self.agent.policy_network(live=True), self.policy_meta, record)
             atomic_save(live, self.out / "policy-live.pt")
         self.plot_curve()
         log.info("checkpoint at episode %d, %d updates", self.episodes, self.agent.updates)
@@ -163,26 +167,24 @@ class Trainer:
         self._truncate_csv(state["csv_rows"])
         # A run resumed elsewhere lists each machine it trained on, in order.
         here = self.machines[-1]
-        self.machines = state.get("machines", [{"cpu": "not recorded"}])
+        self.machines = [Machine.model_validate(m) for m in state.get("machines", [{}])]
         if self.machines[-1] != here:
             self.machines.append(here)
         self._start_envs(state["env_index"])
         return True
 
-    def meta(self) -> dict:
-        return {
-            "episodes": self.episodes,
-            "env_steps": self.env_steps,
-            "updates": self.agent.updates,
-            "wall_s": round(self.wall_s, 1),
-            "seed": self.seed,
-            "algo": self.cfg.agent.algo,
-            "obs": self.cfg.env.obs,
-            "state": self.cfg.env.state.model_dump(),
-            "frame_stack": self.cfg.env.frame_stack,
-            "machines": self.machines,
-            "config": _jsonable(asdict(self.cfg)),
-        }
+    def record(self) -> TrainingRecord:
+        """The run so far, as its policy files carry it."""
+        return TrainingRecord(
+            seed=self.seed,
+            algo=self.cfg.agent.algo,
+            episodes=self.episodes,
+            env_steps=self.env_steps,
+            updates=self.agent.updates,
+            wall_s=round(self.wall_s, 1),
+            machines=self.machines,
+            config=self.cfg,
+        )
 
     # -- metrics ----------------------------------------------------------------------------
     @property
@@ -342,20 +344,13 @@ class Trainer:
                 self.save_checkpoint()
                 last_ckpt = time.perf_counter()
         self.save_checkpoint()
-        summary = self.meta() | {"success_100": self.success_rate()}
+        summary = self.record().model_dump(mode="json") | {
+            "policy_meta": self.policy_meta.model_dump(mode="json"),
+            "success_100": self.success_rate(),
+        }
         (self.out / "summary.json").write_text(json.dumps(summary, indent=2))
         return summary
 
     def _report(self) -> None:
         if self.progress is not None:
             self.progress(self)
-
-
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if hasattr(obj, "model_dump"):
-        return obj.model_dump()
-    return obj

@@ -17,11 +17,11 @@ def run(args) -> int:
     from training.train import atomic_save
 
     try:
-        blob = average_policies(args.policies)
+        averaged = average_policies(args.policies)
     except ValueError as exc:
         print(f"sacplanner average: {exc}")
         return 2
-    atomic_save(blob, args.out)
-    sources = ", ".join(str(s["episodes"]) for s in blob["meta"]["averaged_from"])
+    atomic_save(averaged.blob(), args.out)
+    sources = ", ".join(str(s.episodes) for s in averaged.record.averaged_from)
     print(f"{args.out}: mean of {len(args.policies)} policies (at episodes {sources})")
     return 0

@@ -7,14 +7,21 @@ checkpoint into them and acts with the mean of the squashed Gaussian.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
+from common.polar import StateParams
 from common.robot import DEFAULT_ROBOT
+from services.inference.checkpoint import (
+    NetworkSizes,
+    PolicyMeta,
+    policy_file_blob,
+    read_policy_file,
+)
 
 LOG_STD_MIN, LOG_STD_MAX = -10.0, 2.0
 
@@ -34,6 +41,43 @@ class NetworkConfig:
     mlp_layers: int = 4
     action_low: tuple[float, float] = DEFAULT_ROBOT.limits.action_low
     action_high: tuple[float, float] = DEFAULT_ROBOT.limits.action_high
+
+    @classmethod
+    def serving(cls, meta: PolicyMeta) -> NetworkConfig:
+        """The network a policy file describes, its input the states it was trained on."""
+        return cls(
+            obs_shape=meta.obs_shape,
+            **meta.network.model_dump(),
+            action_low=meta.action_low,
+            action_high=meta.action_high,
+        )
+
+    def policy_meta(
+        self, state: StateParams, frame_stack: int, frame_gap: int, dt: float
+    ) -> PolicyMeta:
+        """This network's ``PolicyMeta`` when fed ``frame_stack`` of these states; refused
+        where its input shape is not theirs."""
+        meta = PolicyMeta(
+            network=NetworkSizes(
+                conv_filters=self.conv_filters,
+                conv_strides=self.conv_strides,
+                feature_dim=self.feature_dim,
+                hidden_dim=self.hidden_dim,
+                mlp_layers=self.mlp_layers,
+            ),
+            state=state,
+            frame_stack=frame_stack,
+            frame_gap=frame_gap,
+            dt=dt,
+            action_low=self.action_low,
+            action_high=self.action_high,
+        )
+        if tuple(self.obs_shape) != meta.obs_shape:
+            raise ValueError(
+                f"network input {tuple(self.obs_shape)} is not the stacked state's: "
+                f"{frame_stack} x {meta.state_shape} = {meta.obs_shape}"
+            )
+        return meta
 
 
 class Encoder(nn.Module):
@@ -141,31 +185,33 @@ def pick_device(prefer: str = "auto") -> torch.device:
 
 
 class SACPolicy:
-    """Deployment wrapper: loads a checkpoint and acts deterministically on batches."""
+    """Deployment wrapper: a network, the ``PolicyMeta`` of the states it takes, and the
+    run's training record (a dict, typed by ``training``); acts deterministically."""
 
     def __init__(
-        self, network: PolicyNetwork, device: torch.device | None = None, meta: dict | None = None
+        self,
+        network: PolicyNetwork,
+        meta: PolicyMeta,
+        device: torch.device | None = None,
+        training: dict | None = None,
     ):
+        _check_described(network, meta)
         self.device = device or pick_device()
         self.network = network.to(self.device).eval()
-        self.meta = meta or {}
+        self.meta = meta
+        self.training = training or {}
 
     @property
     def obs_shape(self) -> tuple[int, int, int]:
-        return tuple(self.network.cfg.obs_shape)
+        return self.meta.obs_shape
 
     @classmethod
     def load(cls, path: str | Path, device: str = "auto") -> SACPolicy:
         dev = pick_device(device)
-        blob = torch.load(Path(path), map_location=dev, weights_only=False)
-        if "policy" not in blob or "network_config" not in blob:
-            raise ValueError(f"{path}: not a sacplanner policy checkpoint")
-        cfg = NetworkConfig(
-            **{k: tuple(v) if isinstance(v, list) else v for k, v in blob["network_config"].items()}
-        )
-        net = PolicyNetwork(cfg)
-        net.load_state_dict(blob["policy"])
-        return cls(net, dev, blob.get("meta", {}))
+        file = read_policy_file(path, dev)
+        net = PolicyNetwork(NetworkConfig.serving(file.meta))
+        net.load_state_dict(file.weights)
+        return cls(net, file.meta, dev, file.training)
 
     @torch.no_grad()
     def act(self, states: np.ndarray) -> np.ndarray:
@@ -178,20 +224,12 @@ class SACPolicy:
         return a[0] if single else a
 
 
-TRAINING_PERIOD = 0.2  # s between stacked states where a checkpoint does not say (paper)
+def policy_blob(network: PolicyNetwork, meta: PolicyMeta, training: dict) -> dict:
+    """What ``torch.save`` writes for a deployment checkpoint of ``network``."""
+    _check_described(network, meta)
+    return policy_file_blob(network.state_dict(), meta, training)
 
 
-def frame_gap(meta: dict) -> int:
-    """Control periods between a checkpoint's stacked states (1 for runs before the gap)."""
-    return int(meta.get("config", {}).get("env", {}).get("frame_gap", 1))
-
-
-def stacking(meta: dict) -> tuple[int, float]:
-    """(states stacked on the channels, seconds between them) of a checkpoint's meta."""
-    period = meta.get("config", {}).get("env", {}).get("dt", TRAINING_PERIOD) * frame_gap(meta)
-    return int(meta.get("frame_stack", 1)), float(period)
-
-
-def policy_blob(network: PolicyNetwork, meta: dict) -> dict:
-    """The dictionary a deployment checkpoint holds."""
-    return {"policy": network.state_dict(), "network_config": asdict(network.cfg), "meta": meta}
+def _check_described(network: PolicyNetwork, meta: PolicyMeta) -> None:
+    if network.cfg != NetworkConfig.serving(meta):
+        raise ValueError(f"network {network.cfg} is not the one its meta describes")

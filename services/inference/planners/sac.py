@@ -6,10 +6,10 @@ from pathlib import Path
 
 import numpy as np
 
-from common.polar import StateBuilder, StateParams
+from common.polar import StateBuilder
 from services.inference.frames import FrameHistory
 from services.inference.planners.base import LocalPlanner, PlannerInput, PlannerOutput
-from services.inference.policy import SACPolicy, stacking
+from services.inference.policy import SACPolicy
 
 DEFAULT_POLICY = Path(__file__).resolve().parents[3] / "models" / "sacplanner-drq.pt"
 
@@ -24,15 +24,10 @@ class SACPlanner(LocalPlanner):
                 raise FileNotFoundError(f"policy checkpoint not found: {path}")
             policy = SACPolicy.load(path, device)
         self.policy = policy
-        state = policy.meta.get("state", {})
-        self.states = StateBuilder(StateParams(**state) if state else StateParams())
-        frames, period = stacking(policy.meta)
-        self.history = FrameHistory(frames, period)
-        c, h, w = self.states.shape
-        if (c * frames, h, w) != policy.obs_shape:
-            raise ValueError(
-                f"policy expects {policy.obs_shape}, state is {frames} x {self.states.shape}"
-            )
+        # The policy's input is these states stacked (its network is built to their shape).
+        meta = policy.meta
+        self.states = StateBuilder(meta.state)
+        self.history = FrameHistory(meta.frame_stack, meta.stack_period)
 
     def state(self, inp: PlannerInput):
         return self.states.build(inp.costmap, inp.x, inp.y, inp.yaw, *inp.waypoint)
