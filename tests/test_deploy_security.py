@@ -9,7 +9,10 @@ credentials cannot open a session at all (zenoh.open raises ZError: the router r
 transport); a peer-mode session without credentials opens but never links to the router.
 An authenticated client whose message the access control denies gets no error: the message
 is dropped at the router, so a denial is asserted as "not received within NOT_RECEIVED_S"
-next to an allowed control that is received in the same test.
+next to an allowed control that is received in the same test. The control goes first, put
+until it arrives: then the route it proves (the subscriber known at the router) is in place
+before the denied attempt, with no fixed wait for declarations to travel. Denied and
+control messages carry different payloads, so one key can serve both.
 """
 
 from __future__ import annotations
@@ -45,7 +48,9 @@ PASSWORDS = {
 }
 WAIT_S = 5.0  # an allowed message arrives well within this
 NOT_RECEIVED_S = 1.5  # a denied one has not arrived after this
-SETTLE_S = 0.3  # declarations reach the router and the other clients
+PUT_PERIOD_S = 0.1
+DENIED = b"denied"  # the payload of every attempt the access control must drop
+CONTROL = b"control"  # the payload of the allowed controls
 
 
 # --- router and clients ---------------------------------------------------------------------
@@ -104,37 +109,64 @@ def login(router) -> Iterator[Callable[[str], zenoh.Session]]:
 
 
 class Inbox:
-    """Every key one subscriber has received, kept."""
+    """Every (key, payload) one subscriber has received, kept."""
 
     def __init__(self, session: zenoh.Session, key_expr: str):
-        self._seen: set[str] = set()
+        self._seen: set[tuple[str, bytes]] = set()
         self._changed = threading.Condition()
         self.subscriber = session.declare_subscriber(key_expr, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         with self._changed:
-            self._seen.add(str(sample.key_expr))
+            self._seen.add((str(sample.key_expr), sample.payload.to_bytes()))
             self._changed.notify_all()
+
+    def has(self, key: str, payload: bytes | None = None) -> bool:
+        with self._changed:
+            return any(k == key and payload in (None, p) for k, p in self._seen)
 
     def wait_for(self, key: str, timeout_s: float = WAIT_S) -> bool:
         """Whether `key` has arrived, waiting up to `timeout_s` for it."""
         with self._changed:
-            return self._changed.wait_for(lambda: key in self._seen, timeout_s)
+            return self._changed.wait_for(lambda: self.has(key), timeout_s)
 
-    def received(self) -> set[str]:
-        """Every key received so far."""
+    def received(self, payload: bytes | None = None) -> set[str]:
+        """Every key received so far (with that payload, if given)."""
         with self._changed:
-            return set(self._seen)
+            return {k for k, p in self._seen if payload in (None, p)}
 
 
-def put_for(session: zenoh.Session, key: str, duration_s: float = NOT_RECEIVED_S) -> None:
-    """Put on `key` every 0.1 s for `duration_s`, through a declared publisher."""
+def put_for(
+    session: zenoh.Session, key: str, duration_s: float = NOT_RECEIVED_S, payload: bytes = DENIED
+) -> None:
+    """Put on `key` every PUT_PERIOD_S for `duration_s`, through a declared publisher."""
     publisher = session.declare_publisher(key)
     try:
         deadline = time.monotonic() + duration_s
         while time.monotonic() < deadline:
-            publisher.put(b"payload")
-            time.sleep(0.1)
+            publisher.put(payload)
+            time.sleep(PUT_PERIOD_S)
+    finally:
+        publisher.undeclare()
+
+
+def put_until(session: zenoh.Session, key: str, *inboxes: Inbox, timeout_s: float = WAIT_S) -> bool:
+    """Put CONTROL on `key` every PUT_PERIOD_S until every inbox has it (False: not in time)."""
+    publisher = session.declare_publisher(key)
+    try:
+        deadline = time.monotonic() + timeout_s
+
+        def arrived() -> bool:
+            if all(inbox.has(key, CONTROL) for inbox in inboxes):
+                return True
+            publisher.put(CONTROL)
+            return False
+
+        while not arrived():
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(PUT_PERIOD_S)
+        return True
     finally:
         publisher.undeclare()
 
@@ -167,16 +199,13 @@ def test_a_wrong_password_cannot_open_a_session(router):
 
 def test_a_peer_without_credentials_never_links_nor_delivers(router, login):
     inbox = Inbox(login("costmap"), keys.robot_wildcard(Topic.SCAN))
+    # control: the same subscriber gets r1's own scan
+    assert put_until(login("r1"), scan("r1"), inbox)
     with zenoh.open(client_config(router, None, mode="peer")) as anonymous:
         deadline = time.monotonic() + NOT_RECEIVED_S
         assert not wait_until(lambda: is_connected(anonymous), deadline)
-        anonymous.put(scan("r1"), b"forged")
-        assert not inbox.wait_for(scan("r1"), NOT_RECEIVED_S)
-    # control: the same subscriber gets r1's own scan
-    robot = login("r1")
-    time.sleep(SETTLE_S)
-    put_for(robot, scan("r1"), 0.5)
-    assert inbox.wait_for(scan("r1"))
+        put_for(anonymous, scan("r1"))
+    assert not inbox.has(scan("r1"), DENIED)
 
 
 # --- what a robot may publish ---------------------------------------------------------------
@@ -185,10 +214,8 @@ def test_a_peer_without_credentials_never_links_nor_delivers(router, login):
 def test_a_robot_cannot_publish_another_robots_scan(login):
     inbox = Inbox(login("costmap"), keys.robot_wildcard(Topic.SCAN))
     r1 = login("r1")
-    time.sleep(SETTLE_S)
+    assert put_until(r1, scan("r1"), inbox)  # control
     put_for(r1, scan("r2"))
-    put_for(r1, scan("r1"), 0.5)  # control, after the denied attempt
-    assert inbox.wait_for(scan("r1"))
     assert inbox.received() == {scan("r1")}
 
 
@@ -196,27 +223,23 @@ def test_a_robot_cannot_publish_another_robots_scan(login):
 def test_a_robot_cannot_publish_any_cmd_vel(login, victim):
     robot_inbox = Inbox(login(victim), cmd_vel(victim))
     observer = Inbox(login("ops"), keys.robot_wildcard(Topic.CMD_VEL))
-    r1 = login("r1")
-    time.sleep(SETTLE_S)
-    put_for(r1, cmd_vel(victim))
-    assert robot_inbox.received() == set()
-    assert observer.received() == set()
     # control: the inference service's command on the same key reaches both
-    put_for(login("inference"), cmd_vel(victim), 0.5)
-    assert robot_inbox.wait_for(cmd_vel(victim))
-    assert observer.wait_for(cmd_vel(victim))
+    assert put_until(login("inference"), cmd_vel(victim), robot_inbox, observer)
+    put_for(login("r1"), cmd_vel(victim))
+    assert robot_inbox.received(DENIED) == set()
+    assert observer.received(DENIED) == set()
 
 
 def test_a_robot_cannot_hold_another_robots_liveliness_token(login):
     tokens: queue.Queue[str] = queue.Queue()
+    # With history: the tokens the router holds arrive whichever declaration reaches it first.
     login("costmap").liveliness().declare_subscriber(
-        keys.robot_alive_wildcard(), lambda sample: tokens.put(str(sample.key_expr))
+        keys.robot_alive_wildcard(), lambda sample: tokens.put(str(sample.key_expr)), history=True
     )
     r1 = login("r1")
-    time.sleep(SETTLE_S)
     r1.liveliness().declare_token(keys.robot_alive_key("r2"))
     r1.liveliness().declare_token(keys.robot_alive_key("r1"))  # control
-    seen = set()
+    seen = {tokens.get(timeout=WAIT_S)}
     deadline = time.monotonic() + NOT_RECEIVED_S
     while (remaining := deadline - time.monotonic()) > 0:
         try:
@@ -235,21 +258,19 @@ def test_a_robot_cannot_subscribe_to_another_robots_cmd_vel(login):
     wildcard = Inbox(login("r1"), keys.robot_wildcard(Topic.CMD_VEL))
     r2 = Inbox(login("r2"), cmd_vel("r2"))
     inference = login("inference")
-    time.sleep(SETTLE_S)
-    put_for(inference, cmd_vel("r2"), 0.5)
-    put_for(inference, cmd_vel("r1"), 0.5)
-    assert r2.wait_for(cmd_vel("r2")), "control: r2 gets its own command"
-    assert own.wait_for(cmd_vel("r1")), "control: r1 gets its own command"
-    assert not snooping.wait_for(cmd_vel("r2"), NOT_RECEIVED_S)
+    assert put_until(inference, cmd_vel("r2"), r2), "control: r2 gets its own command"
+    assert put_until(inference, cmd_vel("r1"), own), "control: r1 gets its own command"
+    put_for(inference, cmd_vel("r2"))
+    assert snooping.received() == set()
     assert wildcard.received() == set()
 
 
 def test_a_robot_cannot_read_another_robots_scans(login):
     snooping = Inbox(login("r1"), scan("r2"))
     costmap = Inbox(login("costmap"), keys.robot_wildcard(Topic.SCAN))
-    time.sleep(SETTLE_S)
-    put_for(login("r2"), scan("r2"))
-    assert costmap.wait_for(scan("r2")), "control: the costmap service gets r2's scan"
+    r2 = login("r2")
+    assert put_until(r2, scan("r2"), costmap), "control: the costmap service gets r2's scan"
+    put_for(r2, scan("r2"))
     assert snooping.received() == set()
 
 
@@ -257,14 +278,14 @@ def test_a_robot_cannot_query_service_health(login):
     health_key = keys.service_health_key("costmap", "test")
     costmap = login("costmap")
     costmap.declare_queryable(health_key, lambda query: query.reply(health_key, b"{}"))
-    time.sleep(SETTLE_S)
 
-    def answers(user: str) -> int:
-        replies = login(user).get(keys.service_health_wildcard(), timeout=NOT_RECEIVED_S)
+    def answers(session: zenoh.Session) -> int:
+        replies = session.get(keys.service_health_wildcard(), timeout=NOT_RECEIVED_S)
         return sum(reply.ok is not None for reply in replies)
 
-    assert answers("r1") == 0
-    assert answers("ops") == 1  # control
+    ops = login("ops")
+    assert wait_until(lambda: answers(ops) == 1, time.monotonic() + WAIT_S)  # control
+    assert answers(login("r1")) == 0
 
 
 # --- what the services may do ---------------------------------------------------------------
@@ -272,31 +293,25 @@ def test_a_robot_cannot_query_service_health(login):
 
 def test_only_the_inference_service_may_publish_commands(login):
     robot = Inbox(login("r1"), cmd_vel("r1"))
-    time.sleep(SETTLE_S)
+    assert put_until(login("inference"), cmd_vel("r1"), robot)  # control
     for service in ("costmap", "waypoint"):
         put_for(login(service), cmd_vel("r1"), 0.7)
-    assert robot.received() == set()
-    put_for(login("inference"), cmd_vel("r1"), 0.5)
-    assert robot.wait_for(cmd_vel("r1"))
+    assert robot.received(DENIED) == set()
 
 
 def test_a_service_cannot_publish_robot_sensor_data(login):
     costmap = Inbox(login("costmap"), keys.robot_wildcard(Topic.SCAN))
-    time.sleep(SETTLE_S)
+    assert put_until(login("r1"), scan("r1"), costmap)  # control
     for service in ("inference", "waypoint"):
         put_for(login(service), scan("r2"), 0.7)
-    put_for(login("r1"), scan("r1"), 0.5)  # control
-    assert costmap.wait_for(scan("r1"))
     assert costmap.received() == {scan("r1")}
 
 
 def test_the_sim_user_acts_only_as_sim_robots(login):
     costmap = Inbox(login("costmap"), keys.robot_wildcard(Topic.SCAN))
     sim = login("sim")
-    time.sleep(SETTLE_S)
+    assert put_until(sim, scan("sim-3f2a9c1d7e4b"), costmap)  # control
     put_for(sim, scan("r1"))
-    put_for(sim, scan("sim-3f2a9c1d7e4b"), 0.5)
-    assert costmap.wait_for(scan("sim-3f2a9c1d7e4b"))
     assert costmap.received() == {scan("sim-3f2a9c1d7e4b")}
 
 
@@ -355,10 +370,8 @@ def test_generated_credentials_work_and_survive_adding_a_robot(tmp_path):
 
         costmap = Inbox(client("costmap"), keys.robot_wildcard(Topic.SCAN))
         x9 = client("x9")
-        time.sleep(SETTLE_S)
+        assert put_until(x9, scan("x9"), costmap)  # control
         put_for(x9, scan("r1"))
-        put_for(x9, scan("x9"), 0.5)
-        assert costmap.wait_for(scan("x9"))
         assert costmap.received() == {scan("x9")}
 
 
@@ -416,12 +429,11 @@ def test_two_secure_routers_relay_only_with_the_zid_subject(tmp_path, peer_subje
         robot = Inbox(r1_on_a, cmd_vel("r1"))
         costmap = Inbox(on(b_endpoint, "costmap"), keys.robot_wildcard(Topic.SCAN))
         inference = on(b_endpoint, "inference")
-        time.sleep(SETTLE_S * 2)
-        put_for(r1_on_a, scan("r1"), 1.0)
-        put_for(inference, cmd_vel("r1"), 1.0)
         if peer_subject:
-            assert costmap.wait_for(scan("r1")), "r1 on A -> costmap on B"
-            assert robot.wait_for(cmd_vel("r1")), "inference on B -> r1 on A"
+            assert put_until(r1_on_a, scan("r1"), costmap), "r1 on A -> costmap on B"
+            assert put_until(inference, cmd_vel("r1"), robot), "inference on B -> r1 on A"
         else:  # B denies everything on its link to A: the mesh carries nothing
+            put_for(r1_on_a, scan("r1"))
+            put_for(inference, cmd_vel("r1"))
             assert costmap.received() == set()
             assert robot.received() == set()
