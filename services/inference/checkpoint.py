@@ -29,9 +29,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from torch.torch_version import TorchVersion
 
 from common.polar import StateBuilder, StateParams
+from common.robot import CONTROL_PERIOD_S
 
-# Seconds between control steps where a legacy checkpoint does not say (the paper's).
-LEGACY_CONTROL_PERIOD = 0.2
 # Keys of a legacy meta that describe the served policy, not the run.
 LEGACY_POLICY_KEYS = ("obs", "state", "frame_stack")
 
@@ -135,7 +134,7 @@ def _legacy_policy_meta(network: dict, meta: dict) -> PolicyMeta:
             "state": state,
             "frame_stack": meta.get("frame_stack", 1),
             "frame_gap": env.get("frame_gap", 1),
-            "dt": env.get("dt", LEGACY_CONTROL_PERIOD),
+            "dt": env.get("dt", CONTROL_PERIOD_S),  # the env's default where unrecorded
             "action_low": network.get("action_low"),
             "action_high": network.get("action_high"),
         }
