@@ -2,12 +2,56 @@
 
 from __future__ import annotations
 
+import os
+import random
+import re
 import socket
+
+# Ports are drawn below the kernel's ephemeral range: a port the OS handed out with bind(0)
+# can be handed out again, or taken as the local end of an outgoing connection, before the
+# test listens on it; one below that range is only ever taken by someone who names it.
+# Each xdist worker draws from its own share of the range, so two workers never pick alike.
+PORT_RANGE = (20000, 32768)
+
+
+def _ephemeral_low() -> int:
+    try:
+        with open("/proc/sys/net/ipv4/ip_local_port_range") as f:
+            return int(f.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768  # Linux's default
+
+
+def _worker_share() -> range:
+    low, high = PORT_RANGE[0], min(PORT_RANGE[1], _ephemeral_low())
+    match = re.fullmatch(r"gw(\d+)", os.environ.get("PYTEST_XDIST_WORKER", ""))
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    index = int(match.group(1)) if match else 0
+    size = (high - low) // max(1, workers)
+    return range(low + index * size, low + (index + 1) * size)
+
+
+_rng = random.Random()
+
+
+def _bindable(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        try:
+            sock.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+        return True
 
 
 def free_tcp_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago (the OS picks it)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+    """A TCP port on 127.0.0.1 that was free a moment ago, from this worker's share."""
+    share = _worker_share()
+    if len(share) >= 100:
+        for _ in range(100):
+            port = _rng.choice(share)
+            if _bindable(port):
+                return port
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:  # let the OS pick
         sock.bind(("127.0.0.1", 0))
         return sock.getsockname()[1]
 

@@ -35,7 +35,7 @@ from sim.driver import SimWorld
 from sim.runner import ClosedLoop
 from sim.scenarios.unix_maze import SHIPPED_MAP, make_scenario
 
-pytestmark = pytest.mark.timeout(20)
+pytestmark = [pytest.mark.timeout(20), pytest.mark.xdist_group("equivalence")]  # one edge
 
 WAIT_S = 10.0  # loading the policy and the first forward pass on a busy machine
 TICKS = 10

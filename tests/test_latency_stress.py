@@ -40,7 +40,7 @@ from services.inference.stage import InferenceStage
 from services.waypoint.stage import WaypointStage
 from sim.driver import SimRobot, SimWorld
 
-pytestmark = pytest.mark.timeout(20)
+pytestmark = [pytest.mark.timeout(20), pytest.mark.xdist_group("latency_stress")]  # one edge
 
 WAIT_S = 8.0
 EDGE_PREFIX = "edge"

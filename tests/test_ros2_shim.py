@@ -49,6 +49,7 @@ from sim.world import World
 
 pytestmark = [
     pytest.mark.timeout(30),  # a hang guard; each test is built to end within 20 s
+    pytest.mark.xdist_group("ros2"),  # one ROS domain per worker: all of them on one worker
     pytest.mark.filterwarnings("ignore:module 'sre_:DeprecationWarning"),  # lark, via rosidl
 ]
 

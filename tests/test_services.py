@@ -37,6 +37,8 @@ from services.inference.planners.shortest_path import ShortestPathPlanner
 from services.inference.stage import InferenceStage
 from services.waypoint.stage import WaypointStage
 
+pytestmark = pytest.mark.xdist_group("services")  # the module's edge, on one worker
+
 WAIT_S = 5.0
 TICK_S = 0.05
 BEAMS = 360

@@ -1,0 +1,39 @@
+"""Suite-wide settings for running the tests in parallel (`make test`: pytest -n 2).
+
+- Each xdist worker keeps torch (and the processes a test starts) to one thread: two
+  workers on a 2-core machine then use both cores without fighting over them, which is
+  what the real-time tests beside them need.
+- The longest modules are collected first, so that xdist hands them out at the start and
+  neither worker is left alone with one of them at the end. The order of tests within a
+  module is kept, and no test depends on another's order.
+- Tests that must not run beside one another, or that share an expensive module fixture,
+  carry `pytest.mark.xdist_group(...)`; `--dist loadgroup` keeps a group on one worker.
+"""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(_var, "1")
+
+# Modules whose tests take tens of seconds each (pytest --durations), longest first.
+LONG_MODULES = (
+    "test_training.py",
+    "test_shipped_model.py",
+    "test_deploy_smoke.py",
+    "test_system.py",
+    "test_ros2_shim.py",
+    "test_teacher.py",
+)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    def rank(item: pytest.Item) -> int:
+        name = item.path.name
+        return LONG_MODULES.index(name) if name in LONG_MODULES else len(LONG_MODULES)
+
+    items.sort(key=rank)  # stable: each module keeps its own order
