@@ -35,7 +35,11 @@ WAIT_S = 5.0
 SPEED = 0.2
 LIMITS = DriveLimits()
 CONTROL_PERIOD = 1.0 / 20.0
-SCHEDULING_SLACK = 0.15  # threads of a loaded 2-core machine
+# How late the threads of this test, the agent and the simulator may wake on a loaded 2-core
+# machine running two test workers (make test). A stop bound here only has to tell the
+# watchdog's stop from none; its exact timing is asserted on an injected clock in
+# test_watchdog.py. Stop times are read from the robot's own record, not when a test looked.
+SCHEDULING_SLACK = 0.5
 
 
 def deadline(seconds: float = WAIT_S) -> float:
@@ -142,6 +146,11 @@ def stopped(robot) -> bool:
     return robot.velocity == (0.0, 0.0)
 
 
+def came_to_rest(robot, since: float) -> float:
+    """When the robot was first at rest after `since`, on the simulator's clock."""
+    return next(p.t for p in robot.trajectory() if p.t >= since and p.v == 0.0 and p.w == 0.0)
+
+
 def never_moves(robot, seconds: float) -> bool:
     end = time.monotonic() + seconds
     while time.monotonic() < end:
@@ -178,7 +187,7 @@ def test_robot_stops_when_the_responder_dies_and_moves_again_when_it_is_back(rig
     killed_at = time.monotonic()
     responder.close()
     assert wait_until(lambda: stopped(robot), deadline())
-    stop_time = time.monotonic() - killed_at
+    stop_time = came_to_rest(robot, killed_at) - killed_at
     allowed = agent.watchdog.command_timeout + SPEED / LIMITS.dec_v + CONTROL_PERIOD
     assert stop_time <= allowed + SCHEDULING_SLACK
     assert agent.state == "stopped_timeout"
@@ -259,7 +268,7 @@ def test_losing_the_edge_stops_the_robot_until_it_is_back_and_commands_flow(rig)
         edge.close()  # the router and the inference token go; so does the responder's link
         assert wait_until(lambda: stopped(robot), deadline())
         allowed = agent.watchdog.command_timeout + SPEED / LIMITS.dec_v + CONTROL_PERIOD
-        assert time.monotonic() - lost_at <= allowed + SCHEDULING_SLACK
+        assert came_to_rest(robot, lost_at) - lost_at <= allowed + SCHEDULING_SLACK
         assert wait_until(lambda: agent.state == "stopped_session", deadline())
         assert never_moves(robot, 0.3)
         back = Edge(edge.endpoint)  # the same endpoint: agent and responder reconnect

@@ -63,7 +63,11 @@ DRIVE_S = 14.0
 LIMITS = DriveLimits()
 SETTINGS = AgentSettings()
 CONTROL_PERIOD = 1.0 / SETTINGS.control_hz
-SCHEDULING_SLACK = 0.15  # threads of a loaded 2-core machine
+# How late the agent's and this node's threads may wake on a loaded 2-core machine running
+# two test workers (make test). A stop bound here only has to tell the watchdog's stop from
+# none; its exact timing is asserted on an injected clock in test_watchdog.py.
+SCHEDULING_SLACK = 0.5
+TICK_LATENESS_S = 0.15  # how late most (95%) control ticks may come
 OUTAGE_S = 1.5
 
 
@@ -286,7 +290,7 @@ def test_edge_outage_gives_zero_twists_at_the_control_rate_then_the_robot_moves_
         gaps = np.diff([t for t, _, _ in after])
         assert len(after) >= 0.7 * (t_restart - zeros[0]) / CONTROL_PERIOD
         # At the control rate, never silent: a busy CI box may delay one tick, not go quiet.
-        assert np.percentile(gaps, 95) <= CONTROL_PERIOD + SCHEDULING_SLACK
+        assert np.percentile(gaps, 95) <= CONTROL_PERIOD + TICK_LATENESS_S
         assert gaps.max() <= 0.5
         assert rig.body.velocity == (0.0, 0.0)
 

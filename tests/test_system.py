@@ -22,6 +22,11 @@ from services.edge import EdgeSettings, run_edge
 from sim.driver import SimWorld
 
 WAIT_S = 8.0
+# How late the threads of this test, the agent and the simulator may wake on a loaded 2-core
+# machine running two test workers (make test). A stop bound here only has to tell the
+# watchdog's stop from none; its exact timing is asserted on an injected clock in
+# test_watchdog.py. Stop times are read from the robot's own record, not when a test looked.
+SCHEDULING_SLACK = 0.5
 
 
 @contextmanager
@@ -114,8 +119,9 @@ def test_killing_inference_stops_the_robot_and_restarting_it_resumes_to_the_goal
         killed = time.monotonic()  # the service has closed: its token is gone
         v0 = 0.5  # the fastest the robot can go: the longest braking
         bound = settings.command_timeout + 1.0 / settings.rate_hz + v0 / settings.robot.limits.dec_v
-        assert _wait(lambda: robot.velocity == (0.0, 0.0), bound + 0.5)
-        assert time.monotonic() - killed <= bound + 0.1
+        assert _wait(lambda: robot.velocity == (0.0, 0.0), bound + SCHEDULING_SLACK)
+        rest = next(p.t for p in robot.trajectory() if p.t >= killed and p.v == 0.0 and p.w == 0.0)
+        assert rest - killed <= bound + SCHEDULING_SLACK
         assert _wait(lambda: any(s.state.startswith("stopped") for s in statuses[-3:]), 2.0)
         stopped_x = robot.pose[0]
         time.sleep(1.0)
@@ -188,7 +194,7 @@ def test_one_robots_new_goal_does_not_change_the_others_plan(router):
             time.sleep(0.1)
         assert _wait(lambda: any(w.goal_id == new.goal_id for w in waypoints["r2"]), 5)
         n = len(waypoints["r1"])
-        time.sleep(1.0)
+        assert _wait(lambda: len(waypoints["r1"]) >= n + 5, WAIT_S)  # a second of r1's ticks
         later = waypoints["r1"][n:]
         assert later and all((w.goal_x, w.goal_y) == r1_goal for w in later)
         assert all(w.robot_id == "r1" for w in waypoints["r1"])
@@ -226,10 +232,7 @@ def test_a_malformed_payload_on_every_subscribed_key_is_counted_and_others_are_s
         )
         token = bad.liveliness().declare_token(keys.robot_alive_key("r9"))
         assert _wait(lambda: agent.metrics.accepted > 5, 20), "r1 is not being served"
-        time.sleep(0.3)  # the services have seen r9's token
         topics = sorted({t for ts in SUBSCRIBED.values() for t in ts})
-        for topic in topics:
-            bad.put(keys.robot_key("r9", keys.Topic(topic)), b"\xc1 not msgpack")
         before = agent.metrics.accepted
         instances = {
             "costmap": "costmap-waypoint",
@@ -238,6 +241,10 @@ def test_a_malformed_payload_on_every_subscribed_key_is_counted_and_others_are_s
         }
 
         def all_counted() -> bool:
+            # Sent again at each look: whenever the services have seen r9's token and the
+            # router its session's declarations, the next round reaches every subscriber.
+            for topic in topics:
+                bad.put(keys.robot_key("r9", keys.Topic(topic)), b"\xc1 not msgpack")
             for service, subscribed in SUBSCRIBED.items():
                 rejected = _health(bad, service, instances[service])["rejected"]
                 if not all(any(k.startswith(f"{t}:") for k in rejected) for t in subscribed):
