@@ -347,30 +347,65 @@ def test_agent_command_runs_the_ros2_driver_with_ros_args_from_the_environment(m
     assert stamped[-1].header.stamp.sec > 0
 
 
+class ManualClock:
+    """A clock that moves only when the test moves it."""
+
+    def __init__(self, now: float = 100.0):
+        self.now = now
+
+    def __call__(self) -> float:
+        return self.now
+
+    def advance(self, seconds: float) -> None:
+        self.now += seconds
+
+
 def test_scans_wait_for_fresh_odometry_and_a_fast_lidar_is_brought_down_to_the_scan_rate():
-    with spinning_node("test_sensors") as node:
-        driver = Ros2Driver("r1", {"scan_rate_hz": 5.0, "max_odom_age_s": 0.3})
-        try:
+    clock = ManualClock()
+    driver = Ros2Driver("r1", {"scan_rate_hz": 5.0, "max_odom_age_s": 0.3}, clock=clock)
+    try:
+        scan = LaserScan(angle_increment=0.1, range_max=8.0, ranges=[1.0])
+        # The node's own callbacks, called as its executor would, each at a time set on
+        # the driver's clock: what a message meets on arrival does not depend on when
+        # this machine gets round to delivering it.
+        driver._on_scan(scan)
+        assert driver.read_scan(0.0) is None, "forwarded without odometry"
+        driver._on_odom(Odometry())
+        clock.advance(0.31)
+        driver._on_scan(scan)
+        assert driver.read_scan(0.0) is None, "forwarded with stale odometry"
+
+        def lidar(period_s: float, scans: int) -> list[float]:
+            """Scans every `period_s` with fresh odometry; the stamps of those forwarded."""
+            stamps = []
+            for _ in range(scans):
+                clock.advance(period_s)
+                driver._on_odom(Odometry())
+                driver._on_scan(scan)
+                if (frame := driver.read_scan(0.0)) is not None:
+                    stamps.append(frame.stamp)
+            return stamps
+
+        fast = lidar(0.05, 20)  # 1 s of a 20 Hz LiDAR: one scan in four
+        assert len(fast) == 5 and np.allclose(np.diff(fast), 0.2)
+        early = lidar(0.19, 5)  # a 5 Hz LiDAR running 5% fast is not halved
+        assert len(early) == 5
+
+        # Over ROS 2: scans and odometry on their topics come out as frames.
+        clock.advance(1.0)
+        with spinning_node("test_sensors") as node:
             scans = node.create_publisher(LaserScan, "scan", qos_profile_sensor_data)
             odoms = node.create_publisher(Odometry, "odom", 10)
             assert wait_until(
                 lambda: scans.get_subscription_count() and odoms.get_subscription_count(),
                 deadline(),
             )
-            scan = LaserScan(angle_increment=0.1, range_max=8.0, ranges=[1.0])
-            scans.publish(scan)
-            assert driver.read_scan(0.3) is None, "forwarded without odometry"
-            odoms.publish(Odometry())
-            time.sleep(0.4)
-            scans.publish(scan)
-            assert driver.read_scan(0.3) is None, "forwarded with stale odometry"
 
-            forwarded, end = 0, deadline(1.0)
-            while time.monotonic() < end:  # a 20 Hz LiDAR with fresh odometry
+            def forwarded() -> bool:
                 odoms.publish(Odometry())
                 scans.publish(scan)
-                time.sleep(0.05)
-                forwarded += driver.read_scan(0.0) is not None
-            assert 4 <= forwarded <= 6
-        finally:
-            driver.close()
+                return driver.read_scan(0.1) is not None
+
+            assert wait_until(forwarded, deadline())
+    finally:
+        driver.close()

@@ -26,7 +26,7 @@ import os
 import shlex
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -136,6 +136,7 @@ class Ros2Driver(Driver):
     """A robot behind ROS 2 topics.
 
     Parameter values come from `parameters` (which win), then `ros_args`, then `defaults`.
+    `clock` stamps what arrives and paces the scans: the agent's clock, time.monotonic.
     """
 
     def __init__(
@@ -147,8 +148,10 @@ class Ros2Driver(Driver):
         ros_args: Sequence[str] = (),
         node_name: str = NODE_NAME,
         domain_id: int | None = None,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.robot_id = robot_id
+        self._clock = clock
         self._context = Context()
         rclpy.init(
             args=[node_name, "--ros-args", *ros_args],
@@ -203,7 +206,7 @@ class Ros2Driver(Driver):
 
     # -- ROS 2 callbacks (spin thread) -----------------------------------------------------
     def _on_scan(self, msg: LaserScan) -> None:
-        now = time.monotonic()
+        now = self._clock()
         rate = self.params.scan_rate_hz
         if rate > 0 and now - self._last_forwarded < RATE_TOLERANCE / rate:
             return
@@ -224,7 +227,7 @@ class Ros2Driver(Driver):
             self._changed.notify_all()
 
     def _on_odom(self, msg: Odometry) -> None:
-        reading = convert.odom_reading(msg, time.monotonic())
+        reading = convert.odom_reading(msg, self._clock())
         with self._changed:
             self._odom = reading
 
@@ -281,7 +284,7 @@ class Ros2Driver(Driver):
         with self._changed:
             if self._odom is not None:
                 return self._odom
-        return OdomReading(time.monotonic(), 0.0, 0.0, 0.0, 0.0, 0.0)  # none yet: at rest
+        return OdomReading(self._clock(), 0.0, 0.0, 0.0, 0.0, 0.0)  # none yet: at rest
 
     def apply(self, v: float, w: float, state: str) -> None:
         with self._publish_lock:
@@ -316,7 +319,7 @@ class Ros2Driver(Driver):
         return convert.twist_stamped(v, w, stamp, self.params.base_frame)
 
     def _publish_status(self, v: float, w: float, state: str) -> None:
-        now = time.monotonic()
+        now = self._clock()
         if state == self._status_state and now - self._status_sent_at < self.params.status_period_s:
             return
         self._status_state, self._status_sent_at = state, now
