@@ -126,10 +126,11 @@ class AgentSettings(SacpSettings):
         keys.DEFAULT_PREFIX,
         description="First chunk(s) of every key; must match the edge's SACP_KEY_PREFIX.",
     )
-    required_service: str | None = Field(
-        "inference",
-        description="Service whose liveliness token must be present for the robot to move "
-        "(None: a Zenoh link is enough).",
+    required_services: list[str] = Field(
+        default_factory=lambda: ["inference", "worker"],
+        description="Services that answer commands (split deployments run `inference`, "
+        "`serve --workers` runs `worker`s): the robot moves only while an instance of one of "
+        "them is alive (empty: a Zenoh link is enough).",
     )
     connect_timeout_s: float = Field(30.0, gt=0, description="Wait this long for the edge, s.")
     robot: RobotModel = Field(
@@ -282,12 +283,14 @@ class RobotAgent:
         self._cmd_sub = session.declare_subscriber(
             keys.robot_key(self.robot_id, keys.Topic.CMD_VEL, prefix=prefix), self._on_command
         )
-        if self.settings.required_service is not None:
-            self._service_sub = session.liveliness().declare_subscriber(
-                keys.service_alive_wildcard(self.settings.required_service, prefix=prefix),
+        self._service_subs = [
+            session.liveliness().declare_subscriber(
+                keys.service_alive_wildcard(name, prefix=prefix),
                 self._on_service_liveliness,
                 history=True,
             )
+            for name in self.settings.required_services
+        ]
 
     # -- sensors ---------------------------------------------------------------------------
     def _sensor_loop(self) -> None:
@@ -428,7 +431,7 @@ class RobotAgent:
         edge_ok = self._session is not None and is_connected(self._session)
         odom = self.driver.read_odom()
         with self._lock:
-            if self.settings.required_service is not None:
+            if self.settings.required_services:
                 edge_ok = edge_ok and bool(self._services_alive)
             self.watchdog.set_session(edge_ok)
             v, w, watchdog_state = self.watchdog.output(now, odom.v, odom.w, self._control_period)

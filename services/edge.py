@@ -1,4 +1,5 @@
-"""An edge process: the three services on one Zenoh session (`sacplanner serve`), or some.
+"""An edge process: the three services on one Zenoh session (`sacplanner serve`), or some;
+or one pipeline worker (`serve --workers`, services.worker) serving its share of the robots.
 
 Everything that can fail on bad settings (the map, the policy file) is loaded before the
 session opens, so a misconfigured edge exits with the reason instead of half serving.
@@ -24,6 +25,7 @@ from services.inference.service import InferenceService, InferenceServiceSetting
 from services.inference.stage import InferenceStage
 from services.waypoint.service import WaypointService, WaypointServiceSettings
 from services.waypoint.stage import WaypointStage
+from services.worker import PipelineWorker
 
 log = logging.getLogger(__name__)
 
@@ -122,3 +124,28 @@ def run_edge(
             (stop or threading.Event()).wait()
         finally:
             close_services(services)
+
+
+def run_worker(
+    settings: EdgeSettings,
+    replicas: int = 1,
+    stop: threading.Event | None = None,
+    ready: Any = None,
+) -> None:
+    """Serve as one pipeline worker until `stop` is set; `ready` (an Event) once serving."""
+    stages = make_stages(settings, SERVICE_NAMES)  # before the session: bad settings fail first
+    with open_session(settings.zenoh) as session:
+        worker = PipelineWorker(
+            session, stages["costmap"], stages["waypoint"], stages["inference"], settings, replicas
+        ).start()
+        try:
+            log.info(
+                "worker %s serving on %s",
+                settings.instance,
+                settings.zenoh.connect or settings.zenoh.listen,
+            )
+            if ready is not None:
+                ready.set()
+            (stop or threading.Event()).wait()
+        finally:
+            worker.close()

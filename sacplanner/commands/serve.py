@@ -1,7 +1,8 @@
 """``sacplanner serve``: the edge services in this process until Ctrl-C or SIGTERM.
 
 With no options: all three services, peer mode listening on tcp/127.0.0.1:7447, multicast
-scouting off, the SAC policy as the default planner. Options override the `SACP_*`
+scouting off, the SAC policy as the default planner. `--workers N`: N pipeline worker
+processes sharing the robots instead (services.supervisor). Options override the `SACP_*`
 variables (see services.edge.EdgeSettings), which override the defaults.
 """
 
@@ -20,6 +21,7 @@ from common.config import ZenohSettings
 from common.grid import MapFormatError
 from services.edge import SERVICE_NAMES, EdgeSettings, run_edge
 from services.inference.registry import PLANNER_NAMES
+from services.supervisor import serve_workers
 
 
 def register(sub) -> None:
@@ -43,6 +45,20 @@ def register(sub) -> None:
     )
     p.add_argument("--mode", choices=["peer", "client"], help="Zenoh mode (default peer)")
     p.add_argument("--instance", help="instance name in liveliness and health keys")
+    p.add_argument(
+        "--workers",
+        type=int,
+        metavar="N",
+        help="run N pipeline worker processes instead of the three services: each serves its "
+        "share of the robots, a robot's whole pipeline in one process (services.worker)",
+    )
+    p.add_argument(
+        "--replicas-per-robot",
+        type=int,
+        default=1,
+        metavar="K",
+        help="with --workers: each robot served by its K highest workers (default 1)",
+    )
     p.set_defaults(func=run)
 
 
@@ -81,8 +97,13 @@ def run(args) -> int:
     stop = threading.Event()
     try:
         settings = edge_settings(args)
+        if args.workers is not None and args.only:
+            raise ValueError("--workers runs whole pipelines; it does not combine with --only")
         with stop_on_signals(stop):
-            run_edge(settings, args.only, stop)
+            if args.workers is not None:
+                serve_workers(settings, args.workers, args.replicas_per_robot, stop)
+            else:
+                run_edge(settings, args.only, stop)
     except (FileNotFoundError, MapFormatError, ValueError) as err:
         print(f"sacplanner serve: {err}", file=sys.stderr)
         return 2

@@ -25,7 +25,7 @@ from common.keys import Topic
 from common.messages import Costmap, Name, VelocityCommand, Waypoint, WireModel
 from services.base import COMMAND_QOS, SeqPairs, ServiceSettings, ZenohService
 from services.inference.registry import PLANNER_NAMES
-from services.inference.stage import InferenceStage, Pair
+from services.inference.stage import InferenceStage, Pair, plan_or_each
 
 log = logging.getLogger(__name__)
 
@@ -126,24 +126,11 @@ class InferenceService(ZenohService):
             if not pairs:
                 return
             self.counters.count("batches")
-            for command in self._plan(pairs):
+            commands, failures = plan_or_each(self.stage, pairs)
+            if failures:
+                self.counters.count("errors", failures)
+            for command in commands:
                 self.guarded(command.robot_id, self._send, command)
-
-    def _plan(self, pairs: list[Pair]) -> list[VelocityCommand]:
-        """One batch; if it fails, each robot alone, so one bad input stops only its robot."""
-        try:
-            return self.stage.plan_batch(pairs)
-        except Exception:
-            log.exception("inference: a batch of %d failed, planning one by one", len(pairs))
-            self.counters.count("errors")
-        commands: list[VelocityCommand] = []
-        for costmap, waypoint in pairs:
-            try:
-                commands.append(self.stage.plan(costmap, waypoint))
-            except Exception:
-                log.exception("inference: planning failed for robot %s", costmap.robot_id)
-                self.counters.count("errors")
-        return commands
 
     def _send(self, command: VelocityCommand) -> None:
         self.publish(command.robot_id, Topic.CMD_VEL, command, COMMAND_QOS)

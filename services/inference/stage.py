@@ -11,12 +11,15 @@ consulting any planner; its ``planner`` field says why (``STOP_GOAL_REACHED``,
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable, Sequence
 
 from common.costmap import CostmapGrid
 from common.messages import Costmap, TraceEntry, VelocityCommand, Waypoint
 from services.inference.planners.base import LocalPlanner, PlannerInput, PlannerOutput
+
+log = logging.getLogger(__name__)
 
 STAGE_NAME = "inference"
 STOP_GOAL_REACHED = "stop:goal_reached"
@@ -86,6 +89,10 @@ class InferenceStage:
         """Drop a robot's planner choice and history (robot gone); it gets the default if it
         returns."""
         self._choice.pop(robot_id, None)
+        self.forget_history(robot_id)
+
+    def forget_history(self, robot_id: str) -> None:
+        """Drop what the planners remember of a robot (its past states), not its choice."""
         for planner in self.planners.values():
             planner.forget(robot_id)
 
@@ -114,6 +121,24 @@ class InferenceStage:
             _command(waypoint, name, output, trace)
             for (_, waypoint), (name, output) in zip(pairs, outputs, strict=True)
         ]
+
+
+def plan_or_each(stage: InferenceStage, pairs: Sequence[Pair]) -> tuple[list[VelocityCommand], int]:
+    """One batch; if it fails, each robot alone, so one bad input stops only its robot.
+    Returns the commands (of the robots that could be planned) and the number of failures."""
+    try:
+        return stage.plan_batch(pairs), 0
+    except Exception:
+        log.exception("inference: a batch of %d failed, planning one by one", len(pairs))
+    commands: list[VelocityCommand] = []
+    failures = 1
+    for costmap, waypoint in pairs:
+        try:
+            commands.append(stage.plan(costmap, waypoint))
+        except Exception:
+            log.exception("inference: planning failed for robot %s", costmap.robot_id)
+            failures += 1
+    return commands, failures
 
 
 def _command(

@@ -1,0 +1,149 @@
+"""`serve --workers N`: N pipeline worker processes behind one Zenoh endpoint.
+
+Each worker is a process of its own (its own interpreter, so N workers use N cores) and
+serves its share of the robots (services.sharding). The robots still reach the edge at
+one endpoint: unless the edge itself connects to a router (client mode), this process
+opens a Zenoh router session on the edge's listen endpoints and the workers connect to
+it as clients. Workers of several edge boxes that reach the same Zenoh network share the
+robots the same way.
+
+A worker that dies is started again after `RESTART_DELAY_S`; meanwhile its robots are
+served by the others, which see its liveliness token go. On stop every worker is asked to
+finish (SIGTERM) and is killed if it has not within `STOP_TIMEOUT_S`.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import signal
+import threading
+import time
+from contextlib import ExitStack
+from typing import Any
+
+from common.config import ZenohSettings
+from common.transport import open_session
+from services.edge import EdgeSettings, run_worker
+
+log = logging.getLogger(__name__)
+
+RESTART_DELAY_S = 1.0
+STOP_TIMEOUT_S = 10.0
+WATCH_PERIOD_S = 0.2
+READY_TIMEOUT_S = 120.0  # a worker loads the policy (torch) before it serves
+
+
+def worker_settings(settings: EdgeSettings, index: int) -> EdgeSettings:
+    """The settings of worker `index`: its own instance name; a client of this process's
+    router unless the edge already connects to a router of its own."""
+    update: dict[str, Any] = {"instance": f"{settings.instance}-w{index}"}
+    if settings.zenoh.mode != "client":
+        update["zenoh"] = ZenohSettings(
+            mode="client", connect=_local(settings.zenoh.listen), listen=[]
+        )
+    return settings.model_copy(update=update)
+
+
+def serve_workers(
+    settings: EdgeSettings,
+    workers: int,
+    replicas: int = 1,
+    stop: threading.Event | None = None,
+    ready: threading.Event | None = None,
+) -> None:
+    """Run `workers` worker processes until `stop` is set; `ready` once every one serves."""
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if not 1 <= replicas <= workers:
+        raise ValueError(f"replicas-per-robot must be in 1..{workers}, got {replicas}")
+    stop = stop or threading.Event()
+    context = multiprocessing.get_context("spawn")  # no forked Zenoh or torch threads
+    with ExitStack() as stack:
+        if settings.zenoh.mode != "client":
+            router = settings.zenoh.model_copy(update={"mode": "router", "connect": []})
+            stack.enter_context(open_session(router))
+        slots = [
+            _WorkerSlot(context, worker_settings(settings, k), replicas) for k in range(workers)
+        ]
+        for slot in slots:
+            slot.start()
+        stack.callback(lambda: [slot.stop() for slot in slots])
+        if not all(slot.wait_ready(READY_TIMEOUT_S) for slot in slots):
+            raise RuntimeError("a worker did not start serving; see its log above")
+        log.info("%d workers serving, %d replica(s) per robot", workers, replicas)
+        if ready is not None:
+            ready.set()
+        while not stop.wait(WATCH_PERIOD_S):
+            for slot in slots:
+                slot.restart_if_dead()
+
+
+class _WorkerSlot:
+    """One worker process, started again when it dies."""
+
+    def __init__(self, context: Any, settings: EdgeSettings, replicas: int) -> None:
+        self.context, self.settings, self.replicas = context, settings, replicas
+        self.process: Any = None
+        self.ready: Any = None
+        self._died_at: float | None = None
+
+    def start(self) -> None:
+        self.ready = self.context.Event()
+        self.process = self.context.Process(
+            target=_worker_main,
+            args=(self.settings.model_dump(mode="json"), self.replicas, self.ready),
+            name=self.settings.instance,
+            daemon=True,
+        )
+        self.process.start()
+
+    def wait_ready(self, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.ready.wait(0.1):
+                return True
+            if not self.process.is_alive():
+                return False
+        return False
+
+    def restart_if_dead(self) -> None:
+        if self.process.is_alive():
+            return
+        now = time.monotonic()
+        if self._died_at is None:
+            self._died_at = now
+            log.warning(
+                "worker %s exited (code %s); its robots go to the others",
+                self.settings.instance,
+                self.process.exitcode,
+            )
+        elif now - self._died_at >= RESTART_DELAY_S:
+            self._died_at = None
+            log.info("starting worker %s again", self.settings.instance)
+            self.start()
+
+    def stop(self) -> None:
+        if self.process is None or not self.process.is_alive():
+            return
+        self.process.terminate()
+        self.process.join(STOP_TIMEOUT_S)
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join()
+
+
+def _worker_main(settings_json: dict, replicas: int, ready: Any) -> None:
+    """A worker process: serve until SIGTERM or SIGINT."""
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(levelname)s %(processName)s %(name)s: %(message)s"
+    )
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    run_worker(EdgeSettings(**settings_json), replicas, stop, ready)
+
+
+def _local(endpoints: list[str]) -> list[str]:
+    """Where a worker on this machine reaches endpoints this process listens on."""
+    return [ep.replace("0.0.0.0", "127.0.0.1").replace("[::]", "[::1]") for ep in endpoints]

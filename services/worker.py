@@ -1,0 +1,172 @@
+"""The edge worker: a robot's whole pipeline in one process, robots shared by rendezvous.
+
+A worker serves the robots it owns (`services.sharding`: the highest-weight live workers
+of each robot id, `replicas` of them). For each of them it pairs the odometry and the
+scan of a tick by seq, updates the robot's costmap, then its waypoint (with the robot's
+latest goal), and plans every ready robot in one batch (one forward pass for all robots
+on the SAC policy): the stages hand over in memory, without the Zenoh hops and the
+encoding that `serve --only` deployments pay between separate services.
+
+No batching wait: the worker takes whatever ticks are ready when it is free; ticks that
+arrive while it works are the next batch. A tick that waited longer than
+`pair_deadline_ms` is not planned (``dropped_late``): its answer would come too late.
+
+Goals and planner choices of every alive robot are kept, owned or not, so a robot that
+comes to this worker (its owner left) is served from its next tick; its costmap starts
+anew from that scan. A robot that moves to another worker has its costmap, plan and
+state history dropped here (``moved_away``).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from typing import TYPE_CHECKING
+
+import zenoh
+
+from common.keys import Topic
+from common.messages import Goal, LaserScan, Odometry, VelocityCommand
+from services.base import COMMAND_QOS, SeqPairs, ZenohService
+from services.costmap.stage import CostmapStage
+from services.inference.service import PlannerChoice
+from services.inference.stage import InferenceStage, Pair, plan_or_each
+from services.sharding import WORKER_SERVICE, Membership
+from services.waypoint.stage import WaypointStage
+
+if TYPE_CHECKING:
+    from services.edge import EdgeSettings
+
+
+class PipelineWorker(ZenohService):
+    name = WORKER_SERVICE
+    events = ("dropped_stale", "dropped_late", "unpaired", "no_goal", "batches", "moved_away")
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        costmap: CostmapStage,
+        waypoint: WaypointStage,
+        inference: InferenceStage,
+        settings: EdgeSettings,
+        replicas: int = 1,
+    ):
+        super().__init__(session, settings)
+        self.costmap_stage, self.waypoint_stage, self.inference_stage = (
+            costmap,
+            waypoint,
+            inference,
+        )
+        self.max_batch = settings.max_batch
+        self.pair_deadline_s = settings.pair_deadline_ms / 1000.0
+        self.membership = Membership(self.instance, replicas, self._on_workers_changed)
+        self._pairs: SeqPairs[Odometry, LaserScan] = SeqPairs(self.counters)
+        self._ticks = self.new_slot()  # robot_id -> (Odometry, LaserScan) of one seq
+        self._goals: dict[str, Goal] = {}
+        self._served: set[str] = set()  # robots whose pipeline state this worker holds
+
+    # --- ZenohService hooks ----------------------------------------------------------------
+
+    def declare_inputs(self) -> None:
+        self._declared.append(self.membership.watch(self.session, self.prefix))
+        self.subscribe(Topic.ODOM, Odometry, self._on_odometry)
+        self.subscribe(Topic.SCAN, LaserScan, self._on_scan)
+        self.subscribe(Topic.GOAL, Goal, self._on_goal)
+        self.subscribe(Topic.PLANNER, PlannerChoice, self._on_planner_choice)
+        self.spawn_worker("pipeline", self._serve_ready)
+
+    def forget_robot(self, robot_id: str) -> None:
+        self._drop_pipeline(robot_id)
+        self.inference_stage.forget(robot_id)
+        self._goals.pop(robot_id, None)
+
+    def health(self) -> dict:
+        health = super().health()
+        with self._lock:
+            health["owned"] = sorted(self._served)
+        health["workers"] = sorted(self.membership.workers)
+        health["pid"] = os.getpid()
+        return health
+
+    # --- inputs (under the service lock) ---------------------------------------------------
+
+    def _on_odometry(self, robot_id: str, odometry: Odometry) -> None:
+        if self.membership.owns(robot_id):
+            self._queue(robot_id, self._pairs.add_first(robot_id, odometry.seq, odometry))
+
+    def _on_scan(self, robot_id: str, scan: LaserScan) -> None:
+        if self.membership.owns(robot_id):
+            self._queue(robot_id, self._pairs.add_second(robot_id, scan.seq, scan))
+
+    def _on_goal(self, robot_id: str, goal: Goal) -> None:
+        self._goals[robot_id] = goal
+
+    def _on_planner_choice(self, robot_id: str, choice: PlannerChoice) -> None:
+        try:
+            self.inference_stage.set_planner(robot_id, choice.planner)
+        except ValueError as err:
+            self.reject_input(Topic.PLANNER, robot_id, "planner", str(err))
+
+    def _queue(self, robot_id: str, tick: tuple[Odometry, LaserScan] | None) -> None:
+        if tick is not None and self._ticks.put(robot_id, tick):
+            self.counters.count("dropped_stale")
+
+    # --- ownership -------------------------------------------------------------------------
+
+    def _on_workers_changed(self, _workers: frozenset[str]) -> None:
+        with self._lock:
+            leaving = [rid for rid in self._served if not self.membership.owns(rid)]
+        for robot_id in leaving:
+            self._ticks.discard(robot_id)
+        if leaving:
+            with self.stage_lock, self._lock:
+                for robot_id in leaving:
+                    self._drop_pipeline(robot_id)
+                    self.counters.count("moved_away")
+
+    def _drop_pipeline(self, robot_id: str) -> None:
+        """Forget what the stages built of a robot (not its goal or planner choice)."""
+        self.costmap_stage.forget(robot_id)
+        self.waypoint_stage.forget(robot_id)
+        self.inference_stage.forget_history(robot_id)
+        self._pairs.forget(robot_id)
+        self._served.discard(robot_id)
+
+    # --- the pipeline ----------------------------------------------------------------------
+
+    def _serve_ready(self) -> None:
+        ready = self._ticks.take(self.max_batch)
+        if not ready:
+            return
+        now = time.monotonic()
+        with self.stage_lock:
+            pairs: list[Pair] = []
+            for robot_id, ready_at, (odometry, scan) in ready:
+                if now - ready_at > self.pair_deadline_s:
+                    self.counters.count("dropped_late")
+                elif self.is_alive(robot_id) and self.membership.owns(robot_id):
+                    self.guarded(robot_id, self._prepare, odometry, scan, pairs)
+            if not pairs:
+                return
+            self.counters.count("batches")
+            commands, failures = plan_or_each(self.inference_stage, pairs)
+            if failures:
+                self.counters.count("errors", failures)
+            for command in commands:
+                self.guarded(command.robot_id, self._send, command)
+
+    def _prepare(self, odometry: Odometry, scan: LaserScan, pairs: list[Pair]) -> None:
+        """The costmap and waypoint of one tick, added to `pairs` (none without a goal)."""
+        robot_id = scan.robot_id
+        with self._lock:
+            self._served.add(robot_id)
+            goal = self._goals.get(robot_id)
+        costmap = self.costmap_stage.update(scan, odometry)
+        waypoint = self.waypoint_stage.update(costmap, goal)
+        if waypoint is None:
+            self.counters.count("no_goal")
+            return
+        pairs.append((costmap, waypoint))
+
+    def _send(self, command: VelocityCommand) -> None:
+        self.publish(command.robot_id, Topic.CMD_VEL, command, COMMAND_QOS)

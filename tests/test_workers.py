@@ -1,0 +1,252 @@
+"""Pipeline workers that share the robots: rendezvous ownership, and on real Zenoh a worker
+leaving, every robot served again by the other, with no stale command ever applied."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
+
+import pytest
+from netutil import loopback_endpoint
+
+from common import keys
+from common.config import AgentZenohSettings, ZenohSettings
+from common.transport import open_session, open_session_retrying, run_router
+from robot_agent.agent import AgentSettings, RobotAgent
+from services.edge import SERVICE_NAMES, EdgeSettings, make_stages
+from services.sharding import WORKER_SERVICE, Membership, owners
+from services.worker import PipelineWorker
+from sim.driver import SimWorld
+
+WAIT_S = 8.0
+ROBOTS = [f"r{k}" for k in range(1, 7)]
+FLEET = [f"robot-{k}" for k in range(1000)]
+
+
+# -- rendezvous ownership ------------------------------------------------------------------
+
+
+def test_every_robot_has_exactly_one_owner_among_the_live_workers():
+    workers = ["a", "b", "c", "d"]
+    share = {w: 0 for w in workers}
+    for robot in FLEET:
+        (owner,) = owners(robot, workers)
+        share[owner] += 1
+        assert [m.owns(robot) for m in map(_member(workers), workers)].count(True) == 1
+    assert all(150 <= n <= 350 for n in share.values()), share  # about 250 each
+
+
+def test_a_worker_leaving_moves_only_its_own_robots():
+    before = {r: owners(r, ["a", "b", "c", "d"])[0] for r in FLEET}
+    after = {r: owners(r, ["a", "b", "d"])[0] for r in FLEET}
+    moved = {r for r in FLEET if before[r] != after[r]}
+    assert moved == {r for r in FLEET if before[r] == "c"}
+
+
+def test_a_worker_joining_takes_about_a_fifth_of_four_workers_robots():
+    before = {r: owners(r, ["a", "b", "c", "d"])[0] for r in FLEET}
+    after = {r: owners(r, ["a", "b", "c", "d", "e"])[0] for r in FLEET}
+    moved = [r for r in FLEET if before[r] != after[r]]
+    assert all(after[r] == "e" for r in moved)
+    assert 0.15 <= len(moved) / len(FLEET) <= 0.25
+
+
+def test_replicas_are_the_highest_distinct_workers_and_the_first_is_the_owner():
+    for robot in FLEET[:100]:
+        two = owners(robot, ["a", "b", "c"], count=2)
+        assert len(set(two)) == 2 and two[0] == owners(robot, ["a", "b", "c"])[0]
+    with pytest.raises(ValueError, match="replicas"):
+        Membership("a", replicas=0)
+
+
+def _member(workers):
+    def make(me: str) -> Membership:
+        m = Membership(me)
+        for w in workers:
+            m.join(w)
+        return m
+
+    return make
+
+
+def test_membership_follows_the_workers_tokens_on_zenoh():
+    endpoint = loopback_endpoint()
+    listen = ZenohSettings(listen=[endpoint])
+    dial = ZenohSettings(listen=[], connect=[endpoint])
+    with open_session(listen) as edge, open_session(dial) as other:
+        membership = Membership("w1")
+        subscriber = membership.watch(edge)
+        token = other.liveliness().declare_token(keys.service_alive_key(WORKER_SERVICE, "w2"))
+        assert _wait(lambda: membership.workers == {"w1", "w2"}, WAIT_S)
+        token.undeclare()
+        assert _wait(lambda: membership.workers == {"w1"}, WAIT_S)
+        membership.leave("w1")  # a worker never leaves its own view
+        assert membership.workers == {"w1"}
+        subscriber.undeclare()
+
+
+# -- two workers on real Zenoh -------------------------------------------------------------
+
+
+def _wait(cond, timeout: float, period: float = 0.02) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(period)
+    return cond()
+
+
+@contextmanager
+def _router(endpoint: str) -> Iterator[None]:
+    stop, ready = threading.Event(), threading.Event()
+    thread = threading.Thread(
+        target=run_router, args=(ZenohSettings(listen=[endpoint]), stop, ready), daemon=True
+    )
+    thread.start()
+    assert ready.wait(WAIT_S), "router did not come up"
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join(WAIT_S)
+
+
+@contextmanager
+def _worker(router: str, name: str) -> Iterator[PipelineWorker]:
+    settings = EdgeSettings(
+        zenoh=ZenohSettings(mode="client", listen=[], connect=[router]),
+        instance=name,
+        planner="sp",
+        extra_planners=[],
+    )
+    stages = make_stages(settings, SERVICE_NAMES)
+    with open_session(settings.zenoh) as session:
+        worker = PipelineWorker(
+            session, stages["costmap"], stages["waypoint"], stages["inference"], settings
+        ).start()
+        try:
+            yield worker
+        finally:
+            worker.close()
+
+
+def _owned(worker: PipelineWorker) -> set[str]:
+    return set(worker.health()["owned"])
+
+
+def _answers(agents: list[RobotAgent]) -> dict[str, int]:
+    return {a.robot_id: a.metrics.accepted for a in agents}
+
+
+@pytest.mark.timeout(120)
+def test_a_leaving_workers_robots_are_served_again_by_the_other_and_none_moves_on_a_stale_command():
+    endpoint = loopback_endpoint()
+    with ExitStack() as stack:
+        stack.enter_context(_router(endpoint))
+        first = stack.enter_context(_worker(endpoint, "wa"))
+        second_cm = _worker(endpoint, "wb")
+        second = second_cm.__enter__()
+        assert _wait(lambda: first.membership.workers == {"wa", "wb"}, WAIT_S)
+        world = stack.enter_context(SimWorld.from_scenario("open", robot_ids=ROBOTS))
+        settings = AgentSettings(
+            zenoh=AgentZenohSettings(mode="client", connect=[endpoint]), connect_timeout_s=WAIT_S
+        )
+        agents = [stack.enter_context(RobotAgent(r, world.robot(r), settings)) for r in ROBOTS]
+
+        # Each robot is served by exactly one of the two, and both serve some.
+        assert _wait(lambda: (_owned(first) | _owned(second)) == set(ROBOTS), 20.0)
+        assert not _owned(first) & _owned(second)
+        assert _owned(first) and _owned(second)
+        moving = _owned(second)
+
+        second_cm.__exit__(None, None, None)  # its token goes: the first takes its robots
+        left_at = time.monotonic()
+        counts = _answers(agents)
+        assert _wait(lambda: all(_answers(agents)[r] > counts[r] for r in ROBOTS), 5.0)
+        served_again_s = time.monotonic() - left_at
+        assert _wait(lambda: _owned(first) == set(ROBOTS), WAIT_S)
+        assert served_again_s < 3.0, served_again_s  # about one tick: the token goes at once
+
+        # Back again: its share moves back to it, and only its share.
+        back = stack.enter_context(_worker(endpoint, "wb"))
+        assert _wait(lambda: _owned(back) == moving and _owned(first) == set(ROBOTS) - moving, 20.0)
+        assert first.counters.snapshot()["moved_away"] >= len(moving)
+        counts = _answers(agents)
+        assert _wait(lambda: all(_answers(agents)[r] > counts[r] + 3 for r in ROBOTS), 10.0)
+
+        # Every command older than max_command_age was dropped, none applied.
+        for agent in agents:
+            ages = list(agent.metrics.latencies)  # of every answer to this robot's scans
+            late = sum(age > settings.max_command_age for age in ages)
+            assert late <= agent.metrics.dropped["stale"]
+            assert agent.metrics.accepted <= len(ages) - late
+        assert all(world.robot(r).collision is None for r in ROBOTS)
+
+
+# -- serve --workers: processes, killed and started again -----------------------------------
+
+
+def _worker_health(session) -> dict[str, dict]:
+    replies = session.get(keys.service_health_wildcard(WORKER_SERVICE), timeout=2.0)
+    found = {}
+    for reply in replies:
+        if reply.ok is not None:
+            health = json.loads(reply.ok.payload.to_bytes())
+            found[health["instance"]] = health
+    return found
+
+
+@pytest.mark.timeout(150)
+def test_a_killed_worker_process_is_replaced_and_its_robots_served_meanwhile(tmp_path):
+    endpoint = loopback_endpoint()
+    command = [sys.executable, "-m", "sacplanner.cli", "serve", "--workers", "2"]
+    command += ["--listen", endpoint, "--planner", "sp", "--instance", "edge"]
+    log = (tmp_path / "serve.log").open("w")
+    serve = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        with ExitStack() as stack:
+            dial = ZenohSettings(listen=[], connect=[endpoint])
+            probe = stack.enter_context(_session_retrying(dial))
+            assert _wait(lambda: set(_worker_health(probe)) == {"edge-w0", "edge-w1"}, 60.0)
+            world = stack.enter_context(SimWorld.from_scenario("open", robot_ids=ROBOTS))
+            settings = AgentSettings(
+                zenoh=AgentZenohSettings(connect=[endpoint]), connect_timeout_s=WAIT_S
+            )
+            agents = [stack.enter_context(RobotAgent(r, world.robot(r), settings)) for r in ROBOTS]
+            owned = lambda: {i: set(h["owned"]) for i, h in _worker_health(probe).items()}  # noqa: E731
+            assert _wait(lambda: set().union(*owned().values()) == set(ROBOTS), 20.0)
+            victim = _worker_health(probe)["edge-w1"]
+
+            os.kill(victim["pid"], signal.SIGKILL)
+            killed_at = time.monotonic()
+            counts = _answers(agents)
+            assert _wait(lambda: all(_answers(agents)[r] > counts[r] for r in ROBOTS), 5.0)
+            assert time.monotonic() - killed_at < 3.0
+
+            # The supervisor starts it again (a new process) and its share moves back.
+            def restarted() -> bool:
+                health = _worker_health(probe)
+                return "edge-w1" in health and health["edge-w1"]["pid"] != victim["pid"]
+
+            assert _wait(restarted, 60.0)
+            assert _wait(lambda: owned().get("edge-w1") == set(victim["owned"]), 20.0)
+            for agent in agents:
+                late = sum(age > settings.max_command_age for age in agent.metrics.latencies)
+                assert late <= agent.metrics.dropped["stale"]
+    finally:
+        serve.send_signal(signal.SIGTERM)
+        assert serve.wait(20.0) == 0, (tmp_path / "serve.log").read_text()[-3000:]
+
+
+@contextmanager
+def _session_retrying(settings: ZenohSettings):
+    with open_session_retrying(settings, timeout_s=60.0) as session:
+        yield session
