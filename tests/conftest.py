@@ -8,13 +8,22 @@
   module is kept, and no test depends on another's order.
 - Tests that must not run beside one another, or that share an expensive module fixture,
   carry `pytest.mark.xdist_group(...)`; `--dist loadgroup` keeps a group on one worker.
+- SIGINT is handled as in a terminal even when the run was started as a background job.
 """
 
 from __future__ import annotations
 
 import os
+import signal
 
 import pytest
+
+# A shell starts a background job (`make test &`, nohup) with SIGINT ignored, and what is
+# ignored stays ignored in every process started from it: the tests that stop a process
+# with SIGINT, as compose stops the sim robots and the demo its fleet, then wait in vain
+# and kill it. Python's own handler again; a process this run starts gets the default.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 if os.environ.get("PYTEST_XDIST_WORKER"):
     for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
