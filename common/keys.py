@@ -31,6 +31,7 @@ class Topic(StrEnum):
     COSTMAP = "costmap"
     WAYPOINT = "waypoint"
     PLANNER = "planner"  # the robot's planner choice
+    REFUSAL = "refusal"  # the edge's answer to a scan it will not plan for (past capacity)
 
 
 _TOPICS = frozenset(topic.value for topic in Topic)

@@ -41,6 +41,7 @@ StatusState = Literal[
     "goal_reached",
     "shield_slow",
     "shield_stop",
+    "edge_full",
 ]
 STATUS_STATES: tuple[str, ...] = get_args(StatusState)
 
@@ -271,6 +272,15 @@ class VelocityCommand(Header):
     w: float = Field(description="angular velocity, rad/s")
     planner: Name
     lost_sight: bool = False
+
+
+class Refusal(Sequenced):
+    """The edge will not plan for this robot now (it echoes the scan it refused): past its
+    capacity, the robots admitted first keep being served fresh. The robot stops and keeps
+    sending scans; it is served again once a slot is free."""
+
+    reason: Literal["edge_full"] = "edge_full"
+    retry_after_s: Positive = Field(description="seconds before asking again is worthwhile")
 
 
 class Status(Stamped):

@@ -40,6 +40,7 @@ from common.config import AgentZenohSettings, SacpSettings
 from common.messages import (
     Goal,
     Odometry,
+    Refusal,
     Status,
     StatusState,
     VelocityCommand,
@@ -157,6 +158,7 @@ class AgentMetrics:
     scans_sent: int = 0
     accepted: int = 0
     rejected: int = 0  # malformed payloads and commands naming another robot
+    refusals: int = 0  # scans the edge refused to plan for (past its capacity)
     dropped: Counter[str] = field(default_factory=Counter)  # watchdog reasons + unknown_scan
     latencies: deque[float] = field(default_factory=lambda: deque(maxlen=LATENCY_SAMPLES))
     watchdog_durations: Counter[str] = field(default_factory=Counter)  # s in each state
@@ -172,6 +174,7 @@ class AgentMetrics:
             "scans_sent": self.scans_sent,
             "accepted": self.accepted,
             "rejected": self.rejected,
+            "refusals": self.refusals,
             "dropped": dict(self.dropped),
             "latency_ms": percentiles_ms(self.latencies, (50, 95, 99), with_max=True),
             "watchdog_s": {k: round(v, 3) for k, v in self.watchdog_durations.items()},
@@ -208,6 +211,7 @@ class RobotAgent:
         self._sent: OrderedDict[int, float] = OrderedDict()  # seq -> stamp of recent scans
         self._seq = 0
         self._services_alive: set[str] = set()
+        self._refused = False  # the edge refused our latest scans; no command since
         # Unique across restarts of this agent: the edge replans on a goal_id it has not seen.
         self._goal_id = time.time_ns() // 1_000_000
         self._goal: GoalPose | None = None
@@ -283,6 +287,9 @@ class RobotAgent:
         self._cmd_sub = session.declare_subscriber(
             keys.robot_key(self.robot_id, keys.Topic.CMD_VEL, prefix=prefix), self._on_command
         )
+        self._refusal_sub = session.declare_subscriber(
+            keys.robot_key(self.robot_id, keys.Topic.REFUSAL, prefix=prefix), self._on_refusal
+        )
         self._service_subs = [
             session.liveliness().declare_subscriber(
                 keys.service_alive_wildcard(name, prefix=prefix),
@@ -344,6 +351,7 @@ class RobotAgent:
             reason = self._judge(cmd, now)
             if reason is None:
                 self.metrics.accepted += 1
+                self._refused = False
             else:
                 self.metrics.dropped[reason] += 1
             count = self.metrics.dropped[reason] if reason is not None else 0
@@ -354,6 +362,27 @@ class RobotAgent:
             reason,
             f"robot {self.robot_id}: cmd_vel seq {cmd.seq} dropped ({reason}, "
             f"age {now - cmd.stamp:.3f} s; {count} so far)",
+        )
+
+    def _on_refusal(self, sample: zenoh.Sample) -> None:
+        """The edge will not plan for us now: say so in the status; the watchdog stops the
+        robot as no command comes, and every next scan asks again."""
+        try:
+            refusal = decode(sample.payload, Refusal)
+        except MessageError as err:
+            self._reject("malformed", f"malformed refusal rejected: {err}")
+            return
+        with self._lock:
+            if refusal.robot_id != self.robot_id or self._sent.get(refusal.seq) != refusal.stamp:
+                return  # not an answer to a scan of ours
+            self.metrics.refusals += 1
+            self._refused = True
+            count = self.metrics.refusals
+        self._wake.set()
+        self._warn(
+            "edge_full",
+            f"robot {self.robot_id}: the edge is full ({refusal.reason}); stopped, asking again "
+            f"({count} refusals so far)",
         )
 
     def _judge(self, cmd: VelocityCommand, now: float) -> str | None:
@@ -450,6 +479,8 @@ class RobotAgent:
         self, watchdog_state: str, shield_state: str, x: float, y: float
     ) -> StatusState:
         """One state for operators: a stop's cause first, then the shield, then the goal."""
+        if self._refused and watchdog_state != "stopped_session":
+            return "edge_full"
         if watchdog_state in STOPPED_STATES:
             return watchdog_state
         if shield_state != "clear":

@@ -14,9 +14,11 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import zenoh
+from pydantic import Field
 
 from common.grid import OccupancyGrid, load_map
 from common.transport import open_session
+from services.admission import AdmissionParams
 from services.base import ZenohService
 from services.costmap.service import CostmapService, CostmapServiceSettings
 from services.costmap.stage import CostmapStage
@@ -34,6 +36,11 @@ SERVICE_NAMES = ("costmap", "waypoint", "inference")
 
 class EdgeSettings(CostmapServiceSettings, WaypointServiceSettings, InferenceServiceSettings):
     """Settings of an edge process: the union of its services' (`SACP_*`), one Zenoh session."""
+
+    admission: AdmissionParams = Field(
+        default_factory=AdmissionParams,
+        description="How many robots a pipeline worker serves (SACP_ADMISSION__MAX_ROBOTS, ...).",
+    )
 
 
 def _costmap_stage(settings: EdgeSettings, static_map: OccupancyGrid | None) -> CostmapStage:

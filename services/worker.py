@@ -10,6 +10,8 @@ encoding that `serve --only` deployments pay between separate services.
 No batching wait: the worker takes whatever ticks are ready when it is free; ticks that
 arrive while it works are the next batch. A tick that waited longer than
 `pair_deadline_ms` is not planned (``dropped_late``): its answer would come too late.
+Past its capacity a worker refuses the robots beyond it (services.admission): each tick
+of a refused robot gets a `Refusal` instead of being planned (``refused``).
 
 Goals and planner choices of every alive robot are kept, owned or not, so a robot that
 comes to this worker (its owner left) is served from its next tick; its costmap starts
@@ -26,7 +28,8 @@ from typing import TYPE_CHECKING
 import zenoh
 
 from common.keys import Topic
-from common.messages import Goal, LaserScan, Odometry, VelocityCommand
+from common.messages import Goal, LaserScan, Odometry, Refusal, VelocityCommand
+from services.admission import Admission
 from services.base import COMMAND_QOS, SeqPairs, ZenohService
 from services.costmap.stage import CostmapStage
 from services.inference.service import PlannerChoice
@@ -40,7 +43,16 @@ if TYPE_CHECKING:
 
 class PipelineWorker(ZenohService):
     name = WORKER_SERVICE
-    events = ("dropped_stale", "dropped_late", "unpaired", "no_goal", "batches", "moved_away")
+    events = (
+        "dropped_stale",
+        "dropped_late",
+        "unpaired",
+        "no_goal",
+        "batches",
+        "moved_away",
+        "refused",
+        "released",
+    )
 
     def __init__(
         self,
@@ -60,6 +72,7 @@ class PipelineWorker(ZenohService):
         self.max_batch = settings.max_batch
         self.pair_deadline_s = settings.pair_deadline_ms / 1000.0
         self.membership = Membership(self.instance, replicas, self._on_workers_changed)
+        self.admission = Admission(settings.admission)
         self._pairs: SeqPairs[Odometry, LaserScan] = SeqPairs(self.counters)
         self._ticks = self.new_slot()  # robot_id -> (Odometry, LaserScan) of one seq
         self._goals: dict[str, Goal] = {}
@@ -77,6 +90,7 @@ class PipelineWorker(ZenohService):
 
     def forget_robot(self, robot_id: str) -> None:
         self._drop_pipeline(robot_id)
+        self.admission.release(robot_id)
         self.inference_stage.forget(robot_id)
         self._goals.pop(robot_id, None)
 
@@ -86,6 +100,12 @@ class PipelineWorker(ZenohService):
             health["owned"] = sorted(self._served)
         health["workers"] = sorted(self.membership.workers)
         health["pid"] = os.getpid()
+        cost = self.admission.cost_s
+        health["admission"] = {
+            "admitted": len(self.admission.admitted),
+            "capacity": self.admission.capacity,
+            "cost_ms": None if cost is None else round(1000.0 * cost, 3),
+        }
         return health
 
     # --- inputs (under the service lock) ---------------------------------------------------
@@ -108,8 +128,22 @@ class PipelineWorker(ZenohService):
             self.reject_input(Topic.PLANNER, robot_id, "planner", str(err))
 
     def _queue(self, robot_id: str, tick: tuple[Odometry, LaserScan] | None) -> None:
-        if tick is not None and self._ticks.put(robot_id, tick):
+        if tick is None:
+            return
+        if not self.admission.admit(robot_id):
+            self._refuse(tick[1])
+        elif self._ticks.put(robot_id, tick):
             self.counters.count("dropped_stale")
+
+    def _refuse(self, scan: LaserScan) -> None:
+        refusal = Refusal(
+            robot_id=scan.robot_id,
+            seq=scan.seq,
+            stamp=scan.stamp,
+            retry_after_s=self.admission.params.retry_after_s,
+        )
+        self.publish(scan.robot_id, Topic.REFUSAL, refusal, COMMAND_QOS)
+        self.counters.count("refused")
 
     # --- ownership -------------------------------------------------------------------------
 
@@ -118,6 +152,7 @@ class PipelineWorker(ZenohService):
             leaving = [rid for rid in self._served if not self.membership.owns(rid)]
         for robot_id in leaving:
             self._ticks.discard(robot_id)
+            self.admission.release(robot_id)
         if leaving:
             with self.stage_lock, self._lock:
                 for robot_id in leaving:
@@ -138,22 +173,30 @@ class PipelineWorker(ZenohService):
         ready = self._ticks.take(self.max_batch)
         if not ready:
             return
-        now = time.monotonic()
+        now = started = time.monotonic()
         with self.stage_lock:
             pairs: list[Pair] = []
+            prepared = 0
             for robot_id, ready_at, (odometry, scan) in ready:
                 if now - ready_at > self.pair_deadline_s:
                     self.counters.count("dropped_late")
                 elif self.is_alive(robot_id) and self.membership.owns(robot_id):
+                    prepared += 1
                     self.guarded(robot_id, self._prepare, odometry, scan, pairs)
-            if not pairs:
-                return
-            self.counters.count("batches")
-            commands, failures = plan_or_each(self.inference_stage, pairs)
-            if failures:
-                self.counters.count("errors", failures)
-            for command in commands:
-                self.guarded(command.robot_id, self._send, command)
+            if pairs:
+                self._plan_and_send(pairs)
+        released = self.admission.record_cost(time.monotonic() - started, prepared)
+        for robot_id in released:
+            self._ticks.discard(robot_id)
+        self.counters.count("released", len(released))
+
+    def _plan_and_send(self, pairs: list[Pair]) -> None:
+        self.counters.count("batches")
+        commands, failures = plan_or_each(self.inference_stage, pairs)
+        if failures:
+            self.counters.count("errors", failures)
+        for command in commands:
+            self.guarded(command.robot_id, self._send, command)
 
     def _prepare(self, odometry: Odometry, scan: LaserScan, pairs: list[Pair]) -> None:
         """The costmap and waypoint of one tick, added to `pairs` (none without a goal)."""

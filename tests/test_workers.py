@@ -20,6 +20,7 @@ from common import keys
 from common.config import AgentZenohSettings, ZenohSettings
 from common.transport import open_session, open_session_retrying, run_router
 from robot_agent.agent import AgentSettings, RobotAgent
+from services.admission import Admission, AdmissionParams
 from services.edge import SERVICE_NAMES, EdgeSettings, make_stages
 from services.sharding import WORKER_SERVICE, Membership, owners
 from services.worker import PipelineWorker
@@ -120,12 +121,15 @@ def _router(endpoint: str) -> Iterator[None]:
 
 
 @contextmanager
-def _worker(router: str, name: str) -> Iterator[PipelineWorker]:
+def _worker(
+    router: str, name: str, admission: AdmissionParams | None = None
+) -> Iterator[PipelineWorker]:
     settings = EdgeSettings(
         zenoh=ZenohSettings(mode="client", listen=[], connect=[router]),
         instance=name,
         planner="sp",
         extra_planners=[],
+        admission=admission or AdmissionParams(),
     )
     stages = make_stages(settings, SERVICE_NAMES)
     with open_session(settings.zenoh) as session:
@@ -250,3 +254,58 @@ def test_a_killed_worker_process_is_replaced_and_its_robots_served_meanwhile(tmp
 def _session_retrying(settings: ZenohSettings):
     with open_session_retrying(settings, timeout_s=60.0) as session:
         yield session
+
+
+# -- admission -----------------------------------------------------------------------------
+
+
+def test_admission_is_first_come_first_served_up_to_a_fixed_capacity():
+    admission = Admission(AdmissionParams(max_robots=2))
+    assert admission.admit("a") and admission.admit("b") and not admission.admit("c")
+    assert admission.admit("a")  # admitted before: still served
+    admission.release("a")
+    assert admission.admit("c") and admission.admitted == ["b", "c"]
+
+
+def test_admission_capacity_follows_the_measured_cost_and_sheds_the_last_admitted():
+    admission = Admission(AdmissionParams(utilisation=0.8, tick_period_s=0.2))
+    robots = [f"r{k}" for k in range(20)]
+    assert all(admission.admit(r) for r in robots)  # no cost measured yet: all welcome
+    assert admission.record_cost(0.010 * 4, 4) == robots[16:]  # 10 ms a tick: 0.16 s / 16
+    assert admission.capacity == 16 and not admission.admit("late")
+    for _ in range(200):  # the cost falls to 5 ms: room for 32
+        admission.record_cost(0.005, 1)
+    assert admission.capacity in (31, 32) and admission.admit("late")  # the average, from above
+
+
+@pytest.mark.timeout(120)
+def test_a_full_worker_refuses_the_robots_beyond_its_capacity_and_keeps_the_others_fresh():
+    endpoint = loopback_endpoint()
+    with ExitStack() as stack:
+        stack.enter_context(_router(endpoint))
+        worker = stack.enter_context(_worker(endpoint, "wa", AdmissionParams(max_robots=3)))
+        world = stack.enter_context(SimWorld.from_scenario("open", robot_ids=ROBOTS))
+        settings = AgentSettings(
+            zenoh=AgentZenohSettings(mode="client", connect=[endpoint]), connect_timeout_s=WAIT_S
+        )
+        agents = {r: stack.enter_context(RobotAgent(r, world.robot(r), settings)) for r in ROBOTS}
+
+        served = lambda: {r for r, a in agents.items() if a.metrics.accepted > 5}  # noqa: E731
+        refused = lambda: {r for r, a in agents.items() if a.state == "edge_full"}  # noqa: E731
+        assert _wait(lambda: len(served()) == 3 and len(refused()) == 3, 20.0)
+        assert served() == set(worker.admission.admitted)
+        starts = {r: world.robot(r).pose for r in refused()}
+        time.sleep(1.0)  # a second of refusals: the refused robots stand
+        for r in refused():
+            assert agents[r].metrics.accepted == 0 and agents[r].metrics.refusals >= 3
+            assert world.robot(r).pose == starts[r]
+        for r in served():
+            late = sum(age > settings.max_command_age for age in agents[r].metrics.latencies)
+            assert late == 0
+
+        # A served robot leaves: one refused robot takes its slot at its next ticks.
+        leaving = sorted(served())[0]
+        waiting = refused()
+        agents[leaving].stop()
+        assert _wait(lambda: len(served() & waiting) == 1, 10.0)
+        assert worker.counters.snapshot()["refused"] > 0
