@@ -18,4 +18,5 @@ BENCHES: dict[str, str] = {
     "planners": "sacplanner.benchmarks.planners_bench",
     "ros2_latency": "sacplanner.benchmarks.ros2_latency",
     "latency": "sacplanner.benchmarks.latency_bench",
+    "fleet": "sacplanner.benchmarks.fleet_bench",
 }

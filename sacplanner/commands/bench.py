@@ -29,11 +29,16 @@ def run(args, module) -> int:
     figures = module.run(args)
     settings = {k: str(v) for k, v in vars(args).items() if k not in ("func", "json")}
     settings["wall_s"] = f"{time.perf_counter() - t0:.1f}"
-    width = max(len(k) for k in figures)
+    # A benchmark with nested figures says how to print them and writes its own JSON schema.
+    shown = getattr(module, "flat_figures", lambda figures: figures)(figures)
+    width = max(len(k) for k in shown)
     print(f"bench {args.bench}")
-    for key, value in figures.items():
+    for key, value in shown.items():
         print(f"  {key:<{width}}  {value}")
     if args.json is not None:
-        write_json(args.json, args.bench, figures, settings)
+        if hasattr(module, "write_json"):
+            module.write_json(args.json, figures)
+        else:
+            write_json(args.json, args.bench, figures, settings)
         print(f"wrote {args.json}")
     return 0

@@ -1,0 +1,203 @@
+"""`sacplanner bench fleet`: recorded ticks, the virtual fleet against a real edge, the bench's
+output, and the fleet's round trips against real robot agents' on the same edge.
+
+The edge is `sacplanner serve --planner sp` in a subprocess on a free loopback port (sp:
+no torch to import); fleets are a few robots for a few seconds."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import ExitStack
+
+import numpy as np
+import pytest
+from netutil import loopback_endpoint
+
+from common.codec import decode
+from common.config import AgentZenohSettings, ZenohSettings
+from common.messages import LaserScan, Odometry, VelocityCommand
+from common.transport import open_session_retrying, wait_until
+from robot_agent.agent import AgentSettings, RobotAgent
+from sacplanner.benchmarks.fleet_bench import (
+    EXTRA_SIZE_KEYS,
+    REQUIRED_SIZE_KEYS,
+    TOP_KEYS,
+    PinnedEdge,
+    capacity_of,
+    passes,
+    wait_for_edge,
+)
+from sacplanner.benchmarks.fleet_load import EncodedTicks, VirtualFleet, is_refusal, plan_fleet
+from sim.recording import ReplayDriver, load, load_or_record, record, save
+
+pytestmark = pytest.mark.timeout(60)
+
+RATE = 5.0
+SOURCE = "c3"  # an 8 m straight run with a pedestrian
+RECORD = {"planner": "sp", "max_time": 4.0}  # sp: recorded without torch
+WAIT_S = 10.0
+
+
+@pytest.fixture(scope="module")
+def recording():
+    return record(SOURCE, **RECORD)
+
+
+@pytest.fixture(scope="module")
+def edge() -> Iterator[str]:
+    """A `sacplanner serve` edge on a free port, up and serving; its endpoint."""
+    endpoint = loopback_endpoint()
+    process = PinnedEdge(endpoint, ["--planner", "sp"])
+    try:
+        with open_session_retrying(_client(endpoint), timeout_s=WAIT_S) as session:
+            wait_for_edge(session, process)
+        yield endpoint
+    finally:
+        process.close()
+
+
+def _client(endpoint: str) -> ZenohSettings:
+    return ZenohSettings(listen=[], connect=[endpoint])
+
+
+def test_recorded_ticks_are_valid_messages_and_replay_deterministically(recording, tmp_path):
+    again = record(SOURCE, **RECORD)
+    assert np.array_equal(recording.ranges, again.ranges)
+    assert np.array_equal(recording.odom, again.odom)
+    moved = np.hypot(*(recording.odom[-1, :2] - recording.odom[0, :2]))
+    assert moved > 0.5, "the recorded robot drove"
+
+    save(tmp_path / "ticks.npz", [recording])
+    (loaded,) = load(tmp_path / "ticks.npz")
+    assert loaded.geometry == recording.geometry and loaded.goal == recording.goal
+    assert np.array_equal(loaded.ranges, recording.ranges, equal_nan=True)
+    cached = load_or_record(tmp_path, (SOURCE,), **RECORD)  # recorded, then cached
+    assert len(list(tmp_path.glob("ticks-*.npz"))) == 1
+    assert np.array_equal(load_or_record(tmp_path, (SOURCE,), **RECORD)[0].odom, cached[0].odom)
+
+    ticks = EncodedTicks.of(recording)
+    first, second = plan_fleet([ticks], 4, RATE, seed=3), plan_fleet([ticks], 4, RATE, seed=3)
+    other = plan_fleet([ticks], 4, RATE, seed=4)
+    assert [(r.offset, r.phase_s) for r in first] == [(r.offset, r.phase_s) for r in second]
+    assert [(r.offset, r.phase_s) for r in first] != [(r.offset, r.phase_s) for r in other]
+    assert len({r.phase_s for r in first}) == 4, "each robot has its own phase"
+    for robot, twin in zip(first, second, strict=True):
+        for seq in (0, 1, len(recording) + 2):  # the last one after the recording wrapped
+            stamp = 100.0 + seq * 0.2
+            odom, scan = robot.payloads(seq, stamp)
+            assert (odom, scan) == twin.payloads(seq, stamp)
+            tick = robot.tick_of(seq)
+            assert decode(scan, LaserScan) == recording.scan(tick, robot.robot_id, seq, stamp)
+            assert decode(odom, Odometry) == recording.odometry(tick, robot.robot_id, seq, stamp)
+
+
+def test_a_command_that_says_the_edge_is_full_counts_as_a_refusal():
+    header = {"robot_id": "v1", "seq": 3, "stamp": 1.0, "v": 0.0, "w": 0.0}
+    assert not is_refusal(VelocityCommand(**header, planner="sp"))
+    assert not is_refusal(VelocityCommand(**header, planner="stop:goal_reached"))
+    assert is_refusal(VelocityCommand(**header, planner="stop:edge_full"))
+
+
+def test_every_virtual_robot_gets_answers_whose_round_trips_it_measures(edge, recording):
+    robots = plan_fleet([EncodedTicks.of(recording)], 3, RATE, seed=1)
+    measured_s = 3.0
+    with open_session_retrying(_client(edge), timeout_s=WAIT_S) as session:
+        fleet = VirtualFleet(session, robots, RATE, max_ticks=200, planner="sp")
+        with fleet:
+            began = time.monotonic()
+            assert wait_until(
+                lambda: min(fleet.answered_per_robot(began - 1.0, math.inf)) > 0,
+                time.monotonic() + WAIT_S,
+            ), "every robot is answered once the edge knows it"
+            start = time.monotonic()
+            time.sleep(measured_s)
+            end = time.monotonic()
+            time.sleep(1.0)  # the last scans' answers
+    window = fleet.window(start, end)
+    assert min(fleet.answered_per_robot(start, end)) > 0
+    expected = len(robots) * measured_s * RATE
+    assert abs(window.scans - expected) <= len(robots) + 1, "each robot ticks at the rate"
+    assert window.answered >= 0.9 * window.scans
+    assert window.round_trips_s.size == window.answered
+    assert np.all(window.round_trips_s > 0) and np.all(window.round_trips_s < 1.0)
+    assert fleet.rejected == 0 and fleet.unmatched == 0 and window.refused_robots == 0
+    assert {"costmap", "waypoint", "inference", "edge"} <= set(window.stages_s)
+    assert np.median(window.stages_s["edge"]) < np.median(window.round_trips_s)
+
+
+def test_the_fleets_round_trips_match_robot_agents_on_the_same_edge(edge, recording):
+    """Two robot agents replaying the recording and two virtual robots replaying it too, at
+    once, each robot at its own phase: same edge, same inputs, same load, so the medians
+    differ only by what each client adds between its stamp and its send and between the
+    answer and its timing."""
+    robots = plan_fleet([EncodedTicks.of(recording)], 2, RATE, seed=2)
+    settings = AgentSettings(
+        zenoh=AgentZenohSettings(connect=[edge]),
+        rate_hz=RATE,
+        planner="sp",
+        connect_timeout_s=WAIT_S,
+    )
+    with ExitStack() as stack:
+        agents = [
+            stack.enter_context(
+                RobotAgent(f"r{i}", ReplayDriver(recording, RATE, 5 * i, phase), settings)
+            )
+            for i, phase in ((1, 0.05), (2, 0.15))  # out of phase, as the virtual robots
+        ]
+        session = stack.enter_context(open_session_retrying(_client(edge), timeout_s=WAIT_S))
+        fleet = stack.enter_context(VirtualFleet(session, robots, RATE, 200, planner="sp"))
+        assert wait_until(
+            lambda: (
+                all(a.metrics.accepted for a in agents)
+                and min(fleet.answered_per_robot(0.0, math.inf)) > 0
+            ),
+            time.monotonic() + WAIT_S,
+        )
+        first = [len(a.metrics.latencies) for a in agents]
+        start = time.monotonic()
+        time.sleep(4.0)
+        end = time.monotonic()
+        agent_rtt = np.concatenate(
+            [list(a.metrics.latencies)[n:] for a, n in zip(agents, first, strict=True)]
+        )
+        time.sleep(1.0)
+    fleet_rtt = fleet.window(start, end).round_trips_s
+    assert agent_rtt.size > 10 and fleet_rtt.size > 10
+    ratio = np.median(fleet_rtt) / np.median(agent_rtt)
+    assert 1 / 2 < ratio < 2, (np.median(fleet_rtt), np.median(agent_rtt))
+
+
+def test_the_bench_writes_exactly_its_keys_and_measures_its_own_cpu(tmp_path):
+    out, png = tmp_path / "fleet.json", tmp_path / "fleet.png"
+    command = [sys.executable, "-m", "sacplanner.cli", "bench", "fleet", "--sizes", "1,2"]
+    command += ["--duration", "2", "--warmup", "1.5", "--serve-args=--planner sp"]
+    command += ["--planner", "sp", "--sources", SOURCE, "--record-planner", "sp"]
+    command += ["--record-max-time", "4", "--cache", str(tmp_path / "cache")]
+    command += ["--floor-samples", "50", "--json", str(out), "--png", str(png)]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=50)
+    assert done.returncode == 0, done.stderr[-2000:]
+
+    figures = json.loads(out.read_text())
+    assert tuple(figures) == TOP_KEYS
+    assert [size["robots"] for size in figures["sizes"]] == [1, 2]
+    for size in figures["sizes"]:
+        assert tuple(size) == (*REQUIRED_SIZE_KEYS, *EXTRA_SIZE_KEYS)
+        assert size["rate_hz"] == 5.0 and size["refused_robots"] == 0
+        assert 0 < size["p50_ms"] <= size["p99_ms"] and size["answered_fraction"] > 0.5
+        assert 0 < size["generator_cpu_cores"] < size["edge_cpu_cores"]
+    assert figures["floor_p50_ms"] > 0
+    passing = [size["robots"] for size in figures["sizes"] if passes(size)]
+    by_size = {size["robots"]: size for size in figures["sizes"]}
+    assert figures["capacity_robots_per_core"] == capacity_of(by_size)  # one edge core
+    assert set(passing) >= {n for n in by_size if n <= capacity_of(by_size)}
+    machine = figures["machine"]
+    assert machine["edge_cores"] == [0] and machine["cores"] >= 1
+    if machine["cores"] > 1:
+        assert not set(machine["generator_cores"]) & set(machine["edge_cores"])
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (tmp_path / "cache" / ".gitignore").read_text() == "*\n"
