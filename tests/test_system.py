@@ -11,6 +11,7 @@ from contextlib import ExitStack, contextmanager
 
 import pytest
 from netutil import loopback_endpoint
+from waiting import wait_for
 
 from common import keys
 from common.codec import decode, encode
@@ -65,15 +66,6 @@ def _agent_settings(router: str) -> AgentSettings:
     )
 
 
-def _wait(cond, timeout: float, period: float = 0.02) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(period)
-    return cond()
-
-
 def _distance_to_goal(robot) -> float:
     x, y, _ = robot.pose
     g = robot.goal()
@@ -88,7 +80,7 @@ def test_a_robot_reaches_its_goal_in_c1_through_the_three_services(router):
         sim = stack.enter_context(SimWorld.from_scenario("c1", robots=1))
         robot = sim.robot("r1")
         agent = stack.enter_context(RobotAgent("r1", robot, _agent_settings(router)))
-        assert _wait(lambda: agent.state == "goal_reached", 110, 0.2), (
+        assert wait_for(lambda: agent.state == "goal_reached", 110, 0.2), (
             f"state {agent.state}, {_distance_to_goal(robot):.2f} m from the goal"
         )
         assert robot.collision is None
@@ -114,20 +106,20 @@ def test_killing_inference_stops_the_robot_and_restarting_it_resumes_to_the_goal
             lambda s: statuses.append(decode(s.payload, Status)),
         )
         with _edge(router, ["inference"]):
-            assert _wait(lambda: robot.velocity[0] > 0.2, 30), "never drove"
+            assert wait_for(lambda: robot.velocity[0] > 0.2, 30), "never drove"
             start_x = robot.pose[0]
         killed = time.monotonic()  # the service has closed: its token is gone
         v0 = 0.5  # the fastest the robot can go: the longest braking
         bound = settings.command_timeout + 1.0 / settings.rate_hz + v0 / settings.robot.limits.dec_v
-        assert _wait(lambda: robot.velocity == (0.0, 0.0), bound + SCHEDULING_SLACK)
+        assert wait_for(lambda: robot.velocity == (0.0, 0.0), bound + SCHEDULING_SLACK)
         rest = next(p.t for p in robot.trajectory() if p.t >= killed and p.v == 0.0 and p.w == 0.0)
         assert rest - killed <= bound + SCHEDULING_SLACK
-        assert _wait(lambda: any(s.state.startswith("stopped") for s in statuses[-3:]), 2.0)
+        assert wait_for(lambda: any(s.state.startswith("stopped") for s in statuses[-3:]), 2.0)
         stopped_x = robot.pose[0]
         time.sleep(1.0)
         assert robot.pose[0] == pytest.approx(stopped_x, abs=1e-6)  # and it stays stopped
         with _edge(router, ["inference"]):
-            assert _wait(lambda: agent.state == "goal_reached", 60, 0.2), agent.state
+            assert wait_for(lambda: agent.state == "goal_reached", 60, 0.2), agent.state
         assert robot.pose[0] > start_x + 3.0 and robot.collision is None
 
 
@@ -152,8 +144,8 @@ def test_the_shield_stops_the_robot_before_a_wall_the_edge_ignores(router):
 
         session.declare_subscriber(keys.robot_wildcard(keys.Topic.SCAN), reckless)
         agent = stack.enter_context(RobotAgent("r1", robot, _agent_settings(router)))
-        assert _wait(lambda: robot.velocity[0] > 0.3, 20), "never drove"
-        assert _wait(lambda: robot.velocity == (0.0, 0.0) and agent.state == "shield_stop", 40)
+        assert wait_for(lambda: robot.velocity[0] > 0.3, 20), "never drove"
+        assert wait_for(lambda: robot.velocity == (0.0, 0.0) and agent.state == "shield_stop", 40)
         time.sleep(1.0)
         assert robot.collision is None
         assert robot.velocity == (0.0, 0.0)
@@ -181,7 +173,7 @@ def test_one_robots_new_goal_does_not_change_the_others_plan(router):
             stack.enter_context(RobotAgent(r, sim.robot(r), _agent_settings(router)))
             for r in ("r1", "r2")
         ]
-        assert _wait(lambda: all(len(w) > 5 for w in waypoints.values()), 20)
+        assert wait_for(lambda: all(len(w) > 5 for w in waypoints.values()), 20)
         r1_goal = (waypoints["r1"][-1].goal_x, waypoints["r1"][-1].goal_y)
         r2_first = waypoints["r2"][-1].goal_id
         from common.messages import Goal
@@ -192,9 +184,9 @@ def test_one_robots_new_goal_does_not_change_the_others_plan(router):
         for _ in range(3):  # the agent re-sends its own goal at 1 Hz: ours is newer
             watcher.put(keys.robot_key("r2", keys.Topic.GOAL), encode(new))
             time.sleep(0.1)
-        assert _wait(lambda: any(w.goal_id == new.goal_id for w in waypoints["r2"]), 5)
+        assert wait_for(lambda: any(w.goal_id == new.goal_id for w in waypoints["r2"]), 5)
         n = len(waypoints["r1"])
-        assert _wait(lambda: len(waypoints["r1"]) >= n + 5, WAIT_S)  # a second of r1's ticks
+        assert wait_for(lambda: len(waypoints["r1"]) >= n + 5, WAIT_S)  # a second of r1's ticks
         later = waypoints["r1"][n:]
         assert later and all((w.goal_x, w.goal_y) == r1_goal for w in later)
         assert all(w.robot_id == "r1" for w in waypoints["r1"])
@@ -231,7 +223,7 @@ def test_a_malformed_payload_on_every_subscribed_key_is_counted_and_others_are_s
             )
         )
         token = bad.liveliness().declare_token(keys.robot_alive_key("r9"))
-        assert _wait(lambda: agent.metrics.accepted > 5, 20), "r1 is not being served"
+        assert wait_for(lambda: agent.metrics.accepted > 5, 20), "r1 is not being served"
         topics = sorted({t for ts in SUBSCRIBED.values() for t in ts})
         before = agent.metrics.accepted
         instances = {
@@ -251,8 +243,8 @@ def test_a_malformed_payload_on_every_subscribed_key_is_counted_and_others_are_s
                     return False
             return True
 
-        assert _wait(all_counted, 10, 0.3)
-        assert _wait(lambda: agent.metrics.accepted > before + 10, 10), "r1 stopped being served"
+        assert wait_for(all_counted, 10, 0.3)
+        assert wait_for(lambda: agent.metrics.accepted > before + 10, 10), "r1 stopped being served"
         for service in SUBSCRIBED:
             assert _health(bad, service, instances[service])["serving"] is True
         del token

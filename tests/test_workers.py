@@ -15,6 +15,7 @@ from contextlib import ExitStack, contextmanager
 
 import pytest
 from netutil import loopback_endpoint
+from waiting import wait_for
 
 from common import keys
 from common.config import AgentZenohSettings, ZenohSettings
@@ -85,24 +86,15 @@ def test_membership_follows_the_workers_tokens_on_zenoh():
         membership = Membership("w1")
         subscriber = membership.watch(edge)
         token = other.liveliness().declare_token(keys.service_alive_key(WORKER_SERVICE, "w2"))
-        assert _wait(lambda: membership.workers == {"w1", "w2"}, WAIT_S)
+        assert wait_for(lambda: membership.workers == {"w1", "w2"}, WAIT_S)
         token.undeclare()
-        assert _wait(lambda: membership.workers == {"w1"}, WAIT_S)
+        assert wait_for(lambda: membership.workers == {"w1"}, WAIT_S)
         membership.leave("w1")  # a worker never leaves its own view
         assert membership.workers == {"w1"}
         subscriber.undeclare()
 
 
 # -- two workers on real Zenoh -------------------------------------------------------------
-
-
-def _wait(cond, timeout: float, period: float = 0.02) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(period)
-    return cond()
 
 
 @contextmanager
@@ -158,7 +150,7 @@ def test_a_leaving_workers_robots_are_served_again_by_the_other_and_none_moves_o
         first = stack.enter_context(_worker(endpoint, "wa"))
         second_cm = _worker(endpoint, "wb")
         second = second_cm.__enter__()
-        assert _wait(lambda: first.membership.workers == {"wa", "wb"}, WAIT_S)
+        assert wait_for(lambda: first.membership.workers == {"wa", "wb"}, WAIT_S)
         world = stack.enter_context(SimWorld.from_scenario("open", robot_ids=ROBOTS))
         settings = AgentSettings(
             zenoh=AgentZenohSettings(mode="client", connect=[endpoint]), connect_timeout_s=WAIT_S
@@ -166,7 +158,7 @@ def test_a_leaving_workers_robots_are_served_again_by_the_other_and_none_moves_o
         agents = [stack.enter_context(RobotAgent(r, world.robot(r), settings)) for r in ROBOTS]
 
         # Each robot is served by exactly one of the two, and both serve some.
-        assert _wait(lambda: (_owned(first) | _owned(second)) == set(ROBOTS), 20.0)
+        assert wait_for(lambda: (_owned(first) | _owned(second)) == set(ROBOTS), 20.0)
         assert not _owned(first) & _owned(second)
         assert _owned(first) and _owned(second)
         moving = _owned(second)
@@ -174,17 +166,19 @@ def test_a_leaving_workers_robots_are_served_again_by_the_other_and_none_moves_o
         second_cm.__exit__(None, None, None)  # its token goes: the first takes its robots
         left_at = time.monotonic()
         counts = _answers(agents)
-        assert _wait(lambda: all(_answers(agents)[r] > counts[r] for r in ROBOTS), 5.0)
+        assert wait_for(lambda: all(_answers(agents)[r] > counts[r] for r in ROBOTS), 5.0)
         served_again_s = time.monotonic() - left_at
-        assert _wait(lambda: _owned(first) == set(ROBOTS), WAIT_S)
+        assert wait_for(lambda: _owned(first) == set(ROBOTS), WAIT_S)
         assert served_again_s < 3.0, served_again_s  # about one tick: the token goes at once
 
         # Back again: its share moves back to it, and only its share.
         back = stack.enter_context(_worker(endpoint, "wb"))
-        assert _wait(lambda: _owned(back) == moving and _owned(first) == set(ROBOTS) - moving, 20.0)
+        assert wait_for(
+            lambda: _owned(back) == moving and _owned(first) == set(ROBOTS) - moving, 20.0
+        )
         assert first.counters.snapshot()["moved_away"] >= len(moving)
         counts = _answers(agents)
-        assert _wait(lambda: all(_answers(agents)[r] > counts[r] + 3 for r in ROBOTS), 10.0)
+        assert wait_for(lambda: all(_answers(agents)[r] > counts[r] + 3 for r in ROBOTS), 10.0)
 
         # Every command older than max_command_age was dropped, none applied.
         for agent in agents:
@@ -219,20 +213,20 @@ def test_a_killed_worker_process_is_replaced_and_its_robots_served_meanwhile(tmp
         with ExitStack() as stack:
             dial = ZenohSettings(listen=[], connect=[endpoint])
             probe = stack.enter_context(_session_retrying(dial))
-            assert _wait(lambda: set(_worker_health(probe)) == {"edge-w0", "edge-w1"}, 60.0)
+            assert wait_for(lambda: set(_worker_health(probe)) == {"edge-w0", "edge-w1"}, 60.0)
             world = stack.enter_context(SimWorld.from_scenario("open", robot_ids=ROBOTS))
             settings = AgentSettings(
                 zenoh=AgentZenohSettings(connect=[endpoint]), connect_timeout_s=WAIT_S
             )
             agents = [stack.enter_context(RobotAgent(r, world.robot(r), settings)) for r in ROBOTS]
             owned = lambda: {i: set(h["owned"]) for i, h in _worker_health(probe).items()}  # noqa: E731
-            assert _wait(lambda: set().union(*owned().values()) == set(ROBOTS), 20.0)
+            assert wait_for(lambda: set().union(*owned().values()) == set(ROBOTS), 20.0)
             victim = _worker_health(probe)["edge-w1"]
 
             os.kill(victim["pid"], signal.SIGKILL)
             killed_at = time.monotonic()
             counts = _answers(agents)
-            assert _wait(lambda: all(_answers(agents)[r] > counts[r] for r in ROBOTS), 5.0)
+            assert wait_for(lambda: all(_answers(agents)[r] > counts[r] for r in ROBOTS), 5.0)
             assert time.monotonic() - killed_at < 3.0
 
             # The supervisor starts it again (a new process) and its share moves back.
@@ -240,8 +234,8 @@ def test_a_killed_worker_process_is_replaced_and_its_robots_served_meanwhile(tmp
                 health = _worker_health(probe)
                 return "edge-w1" in health and health["edge-w1"]["pid"] != victim["pid"]
 
-            assert _wait(restarted, 60.0)
-            assert _wait(lambda: owned().get("edge-w1") == set(victim["owned"]), 20.0)
+            assert wait_for(restarted, 60.0)
+            assert wait_for(lambda: owned().get("edge-w1") == set(victim["owned"]), 20.0)
             for agent in agents:
                 late = sum(age > settings.max_command_age for age in agent.metrics.latencies)
                 assert late <= agent.metrics.dropped["stale"]
@@ -292,7 +286,7 @@ def test_a_full_worker_refuses_the_robots_beyond_its_capacity_and_keeps_the_othe
 
         served = lambda: {r for r, a in agents.items() if a.metrics.accepted > 5}  # noqa: E731
         refused = lambda: {r for r, a in agents.items() if a.state == "edge_full"}  # noqa: E731
-        assert _wait(lambda: len(served()) == 3 and len(refused()) == 3, 20.0)
+        assert wait_for(lambda: len(served()) == 3 and len(refused()) == 3, 20.0)
         assert served() == set(worker.admission.admitted)
         starts = {r: world.robot(r).pose for r in refused()}
         time.sleep(1.0)  # a second of refusals: the refused robots stand
@@ -307,5 +301,5 @@ def test_a_full_worker_refuses_the_robots_beyond_its_capacity_and_keeps_the_othe
         leaving = sorted(served())[0]
         waiting = refused()
         agents[leaving].stop()
-        assert _wait(lambda: len(served() & waiting) == 1, 10.0)
+        assert wait_for(lambda: len(served() & waiting) == 1, 10.0)
         assert worker.counters.snapshot()["refused"] > 0
