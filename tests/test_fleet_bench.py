@@ -20,7 +20,7 @@ from netutil import loopback_endpoint
 
 from common.codec import decode
 from common.config import AgentZenohSettings, ZenohSettings
-from common.messages import LaserScan, Odometry, VelocityCommand
+from common.messages import LaserScan, Odometry
 from common.transport import open_session_retrying, wait_until
 from robot_agent.agent import AgentSettings, RobotAgent
 from sacplanner.benchmarks.fleet_bench import (
@@ -30,9 +30,11 @@ from sacplanner.benchmarks.fleet_bench import (
     PinnedEdge,
     capacity_of,
     passes,
+    tree_cpu_s,
     wait_for_edge,
 )
-from sacplanner.benchmarks.fleet_load import EncodedTicks, VirtualFleet, is_refusal, plan_fleet
+from sacplanner.benchmarks.fleet_load import EncodedTicks, VirtualFleet, plan_fleet
+from sacplanner.benchmarks.latency_bench import _process_cpu_s
 from sim.recording import ReplayDriver, load, load_or_record, record, save
 
 pytestmark = pytest.mark.timeout(60)
@@ -96,13 +98,6 @@ def test_recorded_ticks_are_valid_messages_and_replay_deterministically(recordin
             assert decode(odom, Odometry) == recording.odometry(tick, robot.robot_id, seq, stamp)
 
 
-def test_a_command_that_says_the_edge_is_full_counts_as_a_refusal():
-    header = {"robot_id": "v1", "seq": 3, "stamp": 1.0, "v": 0.0, "w": 0.0}
-    assert not is_refusal(VelocityCommand(**header, planner="sp"))
-    assert not is_refusal(VelocityCommand(**header, planner="stop:goal_reached"))
-    assert is_refusal(VelocityCommand(**header, planner="stop:edge_full"))
-
-
 def test_every_virtual_robot_gets_answers_whose_round_trips_it_measures(edge, recording):
     robots = plan_fleet([EncodedTicks.of(recording)], 3, RATE, seed=1)
     measured_s = 3.0
@@ -128,6 +123,35 @@ def test_every_virtual_robot_gets_answers_whose_round_trips_it_measures(edge, re
     assert fleet.rejected == 0 and fleet.unmatched == 0 and window.refused_robots == 0
     assert {"costmap", "waypoint", "inference", "edge"} <= set(window.stages_s)
     assert np.median(window.stages_s["edge"]) < np.median(window.round_trips_s)
+
+
+def test_refused_robots_are_counted_against_workers_that_admit_two(recording, monkeypatch):
+    """`serve --workers 1` capped at two robots, four virtual robots: two served, two refused;
+    the edge's CPU is its process tree's, the worker's included."""
+    monkeypatch.setenv("SACP_ADMISSION__MAX_ROBOTS", "2")
+    endpoint = loopback_endpoint()
+    process = PinnedEdge(endpoint, ["--planner", "sp", "--workers", "1"])
+    robots = plan_fleet([EncodedTicks.of(recording)], 4, RATE, seed=5)
+    try:
+        with open_session_retrying(_client(endpoint), timeout_s=WAIT_S) as session:
+            wait_for_edge(session, process)
+            with VirtualFleet(session, robots, RATE, max_ticks=200, planner="sp") as fleet:
+                assert wait_until(
+                    lambda: fleet.window(0.0, math.inf).refused_robots == 2,
+                    time.monotonic() + WAIT_S,
+                )
+                start = time.monotonic()
+                time.sleep(2.0)
+                end = time.monotonic()
+                time.sleep(1.0)
+        tree, alone = tree_cpu_s(process.pid), _process_cpu_s(process.pid)
+    finally:
+        process.close()
+    window = fleet.window(start, end)
+    assert window.refused_robots == 2
+    assert sum(n > 0 for n in fleet.answered_per_robot(start, end)) == 2
+    assert window.answered == pytest.approx(window.scans / 2, abs=2)
+    assert tree > alone, "the worker process's CPU is counted"
 
 
 def test_the_fleets_round_trips_match_robot_agents_on_the_same_edge(edge, recording):

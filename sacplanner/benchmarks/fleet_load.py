@@ -5,7 +5,8 @@ liveliness token, sends its goal and planner choice and re-sends them every
 ``goal_period_s``, and every tick publishes odometry then scan under one new seq, both
 stamped with the robot clock (``time.monotonic()``) at sending. Commands are matched to the
 scan they answer by seq and echoed stamp, as the agent matches them, and timed the way the
-agent's watchdog times them: arrival minus echoed stamp.
+agent's watchdog times them: arrival minus echoed stamp. A Refusal (an edge past its
+capacity) answering a scan marks its robot refused.
 
 So that the generator costs far less than the edge it loads, everything that can be is done
 before the run: each recording's ticks are encoded once, all but the robot id, seq and
@@ -21,7 +22,7 @@ import struct
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
 import msgpack
 import numpy as np
@@ -29,10 +30,12 @@ import zenoh
 
 from common import keys
 from common.codec import MessageError, decode, encode
-from common.messages import VelocityCommand
+from common.messages import Refusal, VelocityCommand
 from common.stats import percentiles_ms
 from robot_agent.watchdog import DEFAULT_MAX_COMMAND_AGE
 from sim.recording import Recording
+
+M = TypeVar("M", VelocityCommand, Refusal)
 
 HEADER_FIELDS = ("robot_id", "seq", "stamp")
 _SEQ_KEY = msgpack.packb("seq")
@@ -45,20 +48,6 @@ START_DELAY_S = 0.2  # tokens and goals travel before the first tick
 SLEEP_MIN_S = 2e-4  # a robot due sooner than this is sent now rather than slept for
 STOP_POLL_S = 0.1  # the timer thread notices a stop this often while it waits
 GOAL_PERIOD_S = 1.0  # as robot_agent's goal_period_s default
-# Words that, in a string field of a command, say the edge refused the robot (an edge with
-# admission control: "edge_full", "refused"); a bool field `refused` true says it too.
-REFUSAL_MARKERS = ("edge_full", "refused")
-
-
-def is_refusal(command: VelocityCommand) -> bool:
-    """Whether an answer says the edge refused to serve its robot. Today's edge never does;
-    this is the one place that reads it, for whichever form an admitting edge adopts."""
-    for name, value in command:
-        if name == "refused" and value is True:
-            return True
-        if isinstance(value, str) and any(marker in value for marker in REFUSAL_MARKERS):
-            return True
-    return False
 
 
 def _map_header(count: int) -> bytes:
@@ -222,11 +211,13 @@ class VirtualFleet:
     # -- life cycle ---------------------------------------------------------------------------
     def start(self) -> VirtualFleet:
         session, prefix = self.session, self.prefix
-        self._declared.append(
-            session.declare_subscriber(
-                keys.robot_wildcard(keys.Topic.CMD_VEL, prefix=prefix), self._on_command
+        for topic, handler in (
+            (keys.Topic.CMD_VEL, self._on_command),
+            (keys.Topic.REFUSAL, self._on_refusal),
+        ):
+            self._declared.append(
+                session.declare_subscriber(keys.robot_wildcard(topic, prefix=prefix), handler)
             )
-        )
         for robot in self.robots:
             self._declared.append(
                 session.liveliness().declare_token(
@@ -315,27 +306,39 @@ class VirtualFleet:
     # -- answers ------------------------------------------------------------------------------
     def _on_command(self, sample: zenoh.Sample) -> None:
         now = time.monotonic()
-        try:
-            command = decode(sample.payload, VelocityCommand)
-            key_id = keys.parse_robot_id(str(sample.key_expr), prefix=self.prefix)
-        except (MessageError, ValueError):
-            self.rejected += 1
+        answer = self._answer(sample, VelocityCommand)
+        if answer is None:
             return
-        index = self._by_id.get(command.robot_id)
-        if index is None or key_id != command.robot_id:
-            self.rejected += 1
-            return
+        index, command = answer
         seq = command.seq
-        if seq >= self.max_ticks or self._sent[index, seq] != command.stamp:
-            self.unmatched += 1
-            return
-        if is_refusal(command):
-            self._refused[index, seq] = True
-        elif math.isnan(self._rtt[index, seq]):
+        if math.isnan(self._rtt[index, seq]):
             self._rtt[index, seq] = now - command.stamp
             self._traces.append((index, seq, command.trace))
         else:
             self.duplicates += 1
+
+    def _on_refusal(self, sample: zenoh.Sample) -> None:
+        answer = self._answer(sample, Refusal)
+        if answer is not None:
+            index, refusal = answer
+            self._refused[index, refusal.seq] = True
+
+    def _answer(self, sample: zenoh.Sample, model: type[M]) -> tuple[int, M] | None:
+        """(robot index, message) of an answer to a scan this fleet sent, else None (counted)."""
+        try:
+            message = decode(sample.payload, model)
+            key_id = keys.parse_robot_id(str(sample.key_expr), prefix=self.prefix)
+        except (MessageError, ValueError):
+            self.rejected += 1
+            return None
+        index = self._by_id.get(message.robot_id)
+        if index is None or key_id != message.robot_id:
+            self.rejected += 1
+            return None
+        if message.seq >= self.max_ticks or self._sent[index, message.seq] != message.stamp:
+            self.unmatched += 1
+            return None
+        return index, message
 
     # -- figures ------------------------------------------------------------------------------
     def window(self, start: float, end: float) -> WindowFigures:
