@@ -32,6 +32,7 @@ bench: $(STAMP)
 	$(BIN)/sacplanner bench planners --json bench/out/planners.json
 	$(BIN)/sacplanner bench ros2_latency --json bench/out/ros2_latency.json
 	$(BIN)/sacplanner bench latency --sweep 1,10,50,100 --rate 5 --duration 20 --json bench/out/latency.json
+	$(BIN)/sacplanner bench fleet --sizes 1,10,50,100 --rate 5 --duration 20 --find-capacity --json bench/out/fleet.json --png bench/out/fleet.png
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
