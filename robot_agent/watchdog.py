@@ -44,7 +44,8 @@ class DropReason(StrEnum):
     """Why a well-formed command was not accepted."""
 
     STALE = "stale"  # older than max_command_age on arrival
-    OUT_OF_ORDER = "out_of_order"  # a command for a later (or the same) scan was accepted
+    OUT_OF_ORDER = "out_of_order"  # a command for a later scan was accepted
+    DUPLICATE = "duplicate"  # another answer to the scan whose command was accepted (replicas)
     FUTURE_STAMP = "future_stamp"  # echoes a stamp the robot's clock has not reached
     SESSION_LOST = "session_lost"  # arrived while the edge was considered gone
 
@@ -137,6 +138,8 @@ class LatencyWatchdog:
     def _drop_reason(self, cmd: VelocityCommand, now: float) -> DropReason | None:
         if not self._session_alive:
             return DropReason.SESSION_LOST
+        if cmd.seq == self._last_seq:
+            return DropReason.DUPLICATE  # not a stale answer, whatever its age: one was used
         age = now - cmd.stamp
         if age < -FUTURE_STAMP_TOLERANCE:
             return DropReason.FUTURE_STAMP

@@ -51,7 +51,16 @@ def test_out_of_order_and_duplicate_commands_are_dropped():
     assert not dog.on_command(command(4, stamp=10.99, v=-0.3), now=11.06)
     assert dog.last_drop is DropReason.OUT_OF_ORDER
     assert not dog.on_command(command(5, stamp=11.0, v=-0.3), now=11.07)
+    assert dog.last_drop is DropReason.DUPLICATE
     assert dog.output(11.08, 0.3, 0.0, TICK)[:2] == (0.3, 0.2)
+
+
+def test_a_late_second_answer_to_a_used_scan_is_a_duplicate_not_a_stale_stop():
+    dog = watchdog()  # two replicas answered seq 5; the second one comes too late
+    assert dog.on_command(command(5, stamp=11.0), now=11.05)
+    assert not dog.on_command(command(5, stamp=11.0), now=11.2)
+    assert dog.last_drop is DropReason.DUPLICATE
+    assert dog.output(11.3, 0.0, 0.0, TICK)[2] == "stopped_timeout"  # not stopped_stale
 
 
 def test_timeout_brakes_within_the_deceleration_limits_to_zero():
