@@ -21,7 +21,7 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
-	$(BIN)/python -m pytest -q --timeout=120 -n 2 --dist loadgroup tests
+	$(BIN)/python -m pytest -q --timeout=120 -n 3 --dist loadgroup tests
 
 bench: $(STAMP)
 	$(BIN)/sacplanner bench costmap --json bench/out/costmap.json

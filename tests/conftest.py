@@ -1,10 +1,11 @@
-"""Suite-wide settings for running the tests in parallel (`make test`: pytest -n 2).
+"""Suite-wide settings for running the tests in parallel (`make test`: pytest -n 3).
 
-- Each xdist worker keeps torch (and the processes a test starts) to one thread: two
-  workers on a 2-core machine then use both cores without fighting over them, which is
-  what the real-time tests beside them need.
+- Three workers on a 2-core machine: most of the suite waits on real time (robots driving,
+  Zenoh round trips, denials awaited), so a third worker runs while two compute.
+- Each xdist worker keeps torch (and the processes a test starts) to one thread, so the
+  computing tests take a core each and leave the real-time tests beside them a share.
 - The longest modules are collected first, so that xdist hands them out at the start and
-  neither worker is left alone with one of them at the end. The order of tests within a
+  no worker is left alone with one of them at the end. The order of tests within a
   module is kept, and no test depends on another's order.
 - Tests that must not run beside one another, or that share an expensive module fixture,
   carry `pytest.mark.xdist_group(...)`; `--dist loadgroup` keeps a group on one worker.

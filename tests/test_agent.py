@@ -36,7 +36,7 @@ SPEED = 0.2
 LIMITS = DriveLimits()
 CONTROL_PERIOD = 1.0 / 20.0
 # How late the threads of this test, the agent and the simulator may wake on a loaded 2-core
-# machine running two test workers (make test). A stop bound here only has to tell the
+# machine running three test workers (make test). A stop bound here only has to tell the
 # watchdog's stop from none; its exact timing is asserted on an injected clock in
 # test_watchdog.py. Stop times are read from the robot's own record, not when a test looked.
 SCHEDULING_SLACK = 0.5

@@ -64,7 +64,7 @@ LIMITS = DriveLimits()
 SETTINGS = AgentSettings()
 CONTROL_PERIOD = 1.0 / SETTINGS.control_hz
 # How late the agent's and this node's threads may wake on a loaded 2-core machine running
-# two test workers (make test). A stop bound here only has to tell the watchdog's stop from
+# three test workers (make test). A stop bound here only has to tell the watchdog's stop from
 # none; its exact timing is asserted on an injected clock in test_watchdog.py.
 SCHEDULING_SLACK = 0.5
 TICK_LATENESS_S = 0.15  # how late most (95%) control ticks may come
