@@ -337,7 +337,7 @@ def test_two_inference_replicas_behind_a_second_router_of_a_mesh(tmp_path):
     """docs/deploy.md's scale-out: router B (the same router.json5) connects to router A;
     the robot and costmap/waypoint use A, two inference replicas use B. The robot reaches
     its goal, and both replicas answered it: each scan got two commands, the later one
-    dropped by the agent as out_of_order."""
+    dropped by the agent as a duplicate."""
     model = load_compose(COMPOSE, env=planner_env())
     stack = LocalStack(model, tmp_path)
     router_b = f"tcp/127.0.0.1:{free_tcp_port()}"
@@ -361,7 +361,7 @@ def test_two_inference_replicas_behind_a_second_router_of_a_mesh(tmp_path):
         assert code == 0, robot.tail()
         summary = json.loads(out.strip().splitlines()[-1])
         assert summary["final_state"] == "goal_reached", summary
-        assert summary["dropped"].get("out_of_order", 0) > summary["accepted"] / 4, summary
+        assert summary["dropped"].get("duplicate", 0) > summary["accepted"] / 4, summary
         for replica in replicas:
             assert stack.stop(replica)[0] == 0, replica.tail()
     finally:
