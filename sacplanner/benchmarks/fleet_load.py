@@ -11,8 +11,10 @@ capacity) answering a scan marks its robot refused.
 So that the generator costs far less than the edge it loads, everything that can be is done
 before the run: each recording's ticks are encoded once, all but the robot id, seq and
 stamp; each robot's id is encoded once; a send only joins bytes. All robots share one
-session, one timer thread plays every robot's ticks at its own phase, and the answers land
-in preallocated arrays that are read once the run is over.
+session and one timer thread plays every robot's ticks at its own phase. An answer is only
+stamped with its arrival and kept as it came; answers are decoded, validated as strictly
+as the agent does and matched to their scans when the figures are asked for (after the
+run), so that work does not compete with the edge while it is measured.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import math
 import struct
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -200,6 +203,9 @@ class VirtualFleet:
         self._rtt = np.full(shape, np.nan)
         self._refused = np.zeros(shape, dtype=bool)
         self._traces: list[tuple[int, int, list]] = []
+        # (arrival, message type, key, payload) of answers not yet looked at
+        self._inbox: deque[tuple[float, type, str, bytes]] = deque()
+        self._drain_lock = threading.Lock()
         self.rejected = 0  # answers that are no valid command, or on another robot's key
         self.unmatched = 0  # valid commands answering no scan this fleet sent
         self.duplicates = 0  # second answers to a scan (replicated edges)
@@ -306,28 +312,35 @@ class VirtualFleet:
     # -- answers ------------------------------------------------------------------------------
     def _on_command(self, sample: zenoh.Sample) -> None:
         now = time.monotonic()
-        answer = self._answer(sample, VelocityCommand)
-        if answer is None:
-            return
-        index, command = answer
-        seq = command.seq
-        if math.isnan(self._rtt[index, seq]):
-            self._rtt[index, seq] = now - command.stamp
-            self._traces.append((index, seq, command.trace))
-        else:
-            self.duplicates += 1
+        self._inbox.append((now, VelocityCommand, str(sample.key_expr), sample.payload.to_bytes()))
 
     def _on_refusal(self, sample: zenoh.Sample) -> None:
-        answer = self._answer(sample, Refusal)
-        if answer is not None:
-            index, refusal = answer
-            self._refused[index, refusal.seq] = True
+        now = time.monotonic()
+        self._inbox.append((now, Refusal, str(sample.key_expr), sample.payload.to_bytes()))
 
-    def _answer(self, sample: zenoh.Sample, model: type[M]) -> tuple[int, M] | None:
+    def _drain(self) -> None:
+        """Decode and match the answers that came since the last call, in arrival order."""
+        with self._drain_lock:
+            while self._inbox:
+                arrival, model, key, payload = self._inbox.popleft()
+                answer = self._answer(key, payload, model)
+                if answer is None:
+                    continue
+                index, message = answer
+                seq = message.seq
+                if model is Refusal:
+                    self._refused[index, seq] = True
+                elif math.isnan(self._rtt[index, seq]):
+                    self._rtt[index, seq] = arrival - message.stamp
+                    self._traces.append((index, seq, message.trace))
+                else:
+                    self.duplicates += 1
+
+    def _answer(self, key: str, payload: bytes, model: type[M]) -> tuple[int, M] | None:
         """(robot index, message) of an answer to a scan this fleet sent, else None (counted)."""
         try:
-            message = decode(sample.payload, model)
-            key_id = keys.parse_robot_id(str(sample.key_expr), prefix=self.prefix)
+            message = decode(payload, model)
+            key_id = keys.parse_robot_id(key, prefix=self.prefix)
         except (MessageError, ValueError):
             self.rejected += 1
             return None
@@ -343,6 +356,7 @@ class VirtualFleet:
     # -- figures ------------------------------------------------------------------------------
     def window(self, start: float, end: float) -> WindowFigures:
         """The scans sent within [start, end) (time.monotonic()) and what answered them."""
+        self._drain()
         inside = (self._sent >= start) & (self._sent < end)
         answered = inside & ~np.isnan(self._rtt)
         stages: dict[str, list[float]] = {}
@@ -364,6 +378,7 @@ class VirtualFleet:
 
     def answered_per_robot(self, start: float, end: float) -> list[int]:
         """How many of each robot's scans sent within [start, end) were answered."""
+        self._drain()
         inside = (self._sent >= start) & (self._sent < end)
         return [int(n) for n in (inside & ~np.isnan(self._rtt)).sum(axis=1)]
 
