@@ -29,6 +29,7 @@ from sacplanner.benchmarks.fleet_bench import (
     TOP_KEYS,
     PinnedEdge,
     capacity_of,
+    next_probe,
     passes,
     tree_cpu_s,
     wait_for_edge,
@@ -96,6 +97,29 @@ def test_recorded_ticks_are_valid_messages_and_replay_deterministically(recordin
             tick = robot.tick_of(seq)
             assert decode(scan, LaserScan) == recording.scan(tick, robot.robot_id, seq, stamp)
             assert decode(odom, Odometry) == recording.odometry(tick, robot.robot_id, seq, stamp)
+
+
+def test_the_capacity_search_doubles_then_bisects_the_first_failure():
+    def size(ok: bool) -> dict:
+        return {"p99_ms": 10.0 if ok else 80.0, "answered_fraction": 1.0, "stale_fraction": 0.0}
+
+    def capacity_found(true_capacity: int, first: list[int]) -> tuple[int, int]:
+        measured = {n: size(n <= true_capacity) for n in first}
+        while (n := next_probe(measured, max_robots=1000)) is not None:
+            measured[n] = size(n <= true_capacity)
+        return capacity_of(measured), len(measured)
+
+    for true_capacity, first in ((137, [1, 10, 50, 100]), (3, [1, 10]), (0, [1])):
+        found, probes = capacity_found(true_capacity, first)
+        tolerance = max(1, math.floor(true_capacity * 0.05))
+        assert true_capacity - tolerance <= found <= true_capacity
+        assert probes <= len(first) + 2 * math.log2(max(2, true_capacity)) + 2
+    assert capacity_found(5000, [1])[0] == 1000, "no further than max_robots"
+    noisy = {10: size(True), 50: size(False), 100: size(True)}
+    assert capacity_of(noisy) == 10, "a pass above a failure does not count"
+    assert not passes({"p99_ms": 10.0, "answered_fraction": 0.98, "stale_fraction": 0.0})
+    assert not passes({"p99_ms": 10.0, "answered_fraction": 1.0, "stale_fraction": 0.001})
+    assert not passes({"p99_ms": None, "answered_fraction": 0.0, "stale_fraction": None})
 
 
 def test_every_virtual_robot_gets_answers_whose_round_trips_it_measures(edge, recording):

@@ -264,21 +264,27 @@ def capacity_of(measured: dict[int, dict[str, Any]]) -> int:
     return bracket(measured)[0]
 
 
+def next_probe(measured: dict[int, dict[str, Any]], max_robots: int) -> int | None:
+    """The next size to measure for the capacity, or None once it is known: double while
+    every size passes (up to `max_robots`), then halve the bracket until it is narrower than
+    CAPACITY_RESOLUTION of its low end (or one robot)."""
+    low, high = bracket(measured)
+    if high is None:
+        size = min(max_robots, max(1, 2 * low))
+    elif high - low <= max(1, math.floor(low * CAPACITY_RESOLUTION)):
+        return None
+    else:
+        size = (low + high) // 2
+    return None if size in measured else size
+
+
 def find_capacity(measured: dict, args, ticks: list, deadline: float) -> None:
-    """Probe sizes into `measured`: doubling until one fails, then bisecting the bracket,
-    while a probe as long as the longest so far still ends before `deadline`."""
+    """Measure `next_probe` sizes into `measured` while a probe as long as the longest so
+    far still ends before `deadline`."""
     longest = 0.0
-    while True:
-        low, high = bracket(measured)
-        if high is None:
-            if low >= args.max_robots:
-                return
-            size = min(args.max_robots, max(1, 2 * low))
-        else:
-            if high - low <= max(1, math.floor(low * CAPACITY_RESOLUTION)):
-                return
-            size = (low + high) // 2
-        if size in measured or time.monotonic() + longest > deadline:
+    while (size := next_probe(measured, args.max_robots)) is not None:
+        if time.monotonic() + longest > deadline:
+            _progress(f"capacity search out of time before {size} robot(s)")
             return
         began = time.monotonic()
         measured[size] = measure(size, args, ticks)
