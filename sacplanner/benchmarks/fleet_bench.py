@@ -438,7 +438,14 @@ def write_png(path: Path, figures: dict[str, Any]) -> None:
     right.set_ylabel("answered fraction")
     lines = ax.get_legend_handles_labels()
     more = right.get_legend_handles_labels()
-    ax.legend(lines[0] + more[0], lines[1] + more[1], loc="center left", fontsize=8)
+    ax.legend(
+        lines[0] + more[0],
+        lines[1] + more[1],
+        loc="upper center",
+        bbox_to_anchor=(0.5, -0.14),  # below the axes: clear of every point
+        ncol=3,
+        fontsize=8,
+    )
     rate = sizes[0]["rate_hz"] if sizes else None
     cores = figures["machine"]["edge_cores"]
     ax.set_title(
