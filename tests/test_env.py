@@ -196,7 +196,11 @@ def test_a_collision_margin_ends_the_charge_earlier_and_evaluation_ignores_it():
         return info["steps"]
 
     assert charge(0.15) < charge(0.0)
-    meta = {"config": {"env": {"collision_margin": 0.02}}, "frame_stack": 1}
+    from services.inference.policy import NetworkConfig
+
+    trained = EnvParams(collision_margin=0.02)
+    net = NetworkConfig(obs_shape=PolarNavEnv(trained).observation_space.shape)
+    meta = net.policy_meta(trained.state, trained.frame_stack, trained.frame_gap, trained.dt)
     assert env_params_for(meta).collision_margin == 0.0  # evaluation counts contact only
 
 
