@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
 import signal
 import threading
 import time
@@ -32,6 +33,11 @@ RESTART_DELAY_S = 1.0
 STOP_TIMEOUT_S = 10.0
 WATCH_PERIOD_S = 0.2
 READY_TIMEOUT_S = 120.0  # a worker loads the policy (torch) before it serves
+
+
+def default_workers() -> int:
+    """One worker per core this process may run on."""
+    return max(1, len(os.sched_getaffinity(0)))
 
 
 def worker_settings(settings: EdgeSettings, index: int) -> EdgeSettings:

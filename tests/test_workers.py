@@ -21,6 +21,8 @@ from common import keys
 from common.config import AgentZenohSettings, ZenohSettings
 from common.transport import open_session, open_session_retrying, run_router
 from robot_agent.agent import AgentSettings, RobotAgent
+from sacplanner.cli import main as cli_main
+from sacplanner.commands.health import pipeline_names
 from services.admission import Admission, AdmissionParams
 from services.edge import SERVICE_NAMES, EdgeSettings, make_stages
 from services.sharding import WORKER_SERVICE, Membership, owners
@@ -214,6 +216,7 @@ def test_a_killed_worker_process_is_replaced_and_its_robots_served_meanwhile(tmp
             dial = ZenohSettings(listen=[], connect=[endpoint])
             probe = stack.enter_context(_session_retrying(dial))
             assert wait_for(lambda: set(_worker_health(probe)) == {"edge-w0", "edge-w1"}, 60.0)
+            assert cli_main(["health", "--connect", endpoint, "--timeout", "10"]) == 0
             world = stack.enter_context(SimWorld.from_scenario("open", robot_ids=ROBOTS))
             settings = AgentSettings(
                 zenoh=AgentZenohSettings(connect=[endpoint]), connect_timeout_s=WAIT_S
@@ -304,3 +307,10 @@ def test_a_full_worker_refuses_the_robots_beyond_its_capacity_and_keeps_the_othe
         agents[leaving].stop()
         assert wait_for(lambda: len(served() & waiting) == 1, 10.0)
         assert worker.counters.snapshot()["refused"] > 0
+
+
+def test_the_edges_health_asks_for_its_workers_or_else_the_three_services():
+    workers = {"worker/edge-w0": {}, "worker/edge-w1": {}}
+    assert pipeline_names(workers) == ["worker"]
+    assert pipeline_names({"costmap/a": {}}) == ["costmap", "inference", "waypoint"]
+    assert pipeline_names({}) == ["costmap", "inference", "waypoint"]

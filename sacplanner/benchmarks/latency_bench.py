@@ -48,6 +48,7 @@ MAX_ROBOTS_PER_WORLD = 20  # the "open" scenario places at most 21 robots
 EDGE_START_TIMEOUT_S = 120.0  # importing torch and loading the policy on a busy machine
 EDGE_INSTANCE = "bench"
 STAGES = ("costmap", "waypoint", "inference")
+COMMANDING = ("inference", "worker")  # the services that answer with commands
 PROGRESS_S = 5.0
 STARTERS = 16  # agents connect in parallel: 100 sequential session opens take long
 FLOOR_KEY = "bench/floor"
@@ -323,29 +324,36 @@ class EdgeProcess:
 
 
 def _wait_for_inference(session, edge: EdgeProcess) -> None:
-    """Block until the edge's inference service announces itself (it serves then)."""
+    """Block until the edge plans: its inference service or its workers announced themselves
+    (a worker's instance is EDGE_INSTANCE-w<k>)."""
     from common import keys
 
-    key = keys.service_alive_key("inference", EDGE_INSTANCE)
+    selector = keys.service_alive_wildcard(prefix=keys.DEFAULT_PREFIX)
     deadline = time.monotonic() + EDGE_START_TIMEOUT_S
     while time.monotonic() < deadline:
         edge.check_running()
-        if any(reply.ok is not None for reply in session.liveliness().get(key, timeout=1.0)):
+        replies = session.liveliness().get(selector, timeout=1.0)
+        tokens = [str(r.ok.key_expr).split("/")[-2:] for r in replies if r.ok is not None]
+        if any(name in COMMANDING for name, instance in tokens if _of_edge(instance)):
             return
         time.sleep(0.2)
-    raise TimeoutError(f"the edge's inference service did not come up in {EDGE_START_TIMEOUT_S} s")
+    raise TimeoutError(f"the edge's planner did not come up in {EDGE_START_TIMEOUT_S} s")
+
+
+def _of_edge(instance: str) -> bool:
+    return instance == EDGE_INSTANCE or instance.startswith(f"{EDGE_INSTANCE}-w")
 
 
 def _edge_counters(session) -> dict[str, Any]:
     """What the edge itself dropped during the whole run, from its health."""
     from sacplanner.commands.health import query_health
 
-    answers = query_health(session, STAGES, timeout_s=5.0)
-    by_service = {h["service"]: h for key, h in answers.items() if key.endswith(EDGE_INSTANCE)}
+    answers = query_health(session, [], timeout_s=5.0)
+    ours = [h for key, h in answers.items() if _of_edge(key.split("/")[-1])]
     return {
-        "edge_dropped_stale": sum(h.get("dropped_stale", 0) for h in by_service.values()),
-        "edge_unpaired": sum(h.get("unpaired", 0) for h in by_service.values()),
-        "edge_dropped_late": by_service.get("inference", {}).get("dropped_late"),
+        "edge_dropped_stale": sum(h.get("dropped_stale", 0) for h in ours),
+        "edge_unpaired": sum(h.get("unpaired", 0) for h in ours),
+        "edge_dropped_late": sum(h.get("dropped_late", 0) for h in ours if "dropped_late" in h),
     }
 
 

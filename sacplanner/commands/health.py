@@ -19,6 +19,7 @@ from common import keys
 from common.config import AgentZenohSettings
 from common.transport import open_session_retrying
 from services.edge import SERVICE_NAMES
+from services.sharding import WORKER_SERVICE
 
 RETRY_S = 0.1  # a service just reached may not have announced its queryable yet
 
@@ -28,8 +29,9 @@ def register(sub) -> None:
     p.add_argument(
         "--service",
         action="append",
-        choices=SERVICE_NAMES,
-        help="service to ask (repeatable); default: all three",
+        choices=(*SERVICE_NAMES, WORKER_SERVICE),
+        help="service to ask (repeatable); default: the edge's pipeline (workers, or else "
+        "the three services)",
     )
     p.add_argument(
         "--connect",
@@ -45,7 +47,7 @@ def query_health(
     session: zenoh.Session, names: Sequence[str], timeout_s: float
 ) -> dict[str, dict[str, Any]]:
     """Health of every instance that answered, by "service/instance"; asks again until each
-    of `names` answered or `timeout_s` passed."""
+    of `names` (at least one service, when `names` is empty) answered or `timeout_s` passed."""
     deadline = time.monotonic() + timeout_s
     answers: dict[str, dict[str, Any]] = {}
     while True:
@@ -56,7 +58,7 @@ def query_health(
             if reply.ok is None:
                 continue
             answers[_instance_of(str(reply.ok.key_expr))] = _parse(reply.ok.payload.to_bytes())
-        if set(names) <= {health.get("service") for health in answers.values()}:
+        if answers and set(names) <= {health.get("service") for health in answers.values()}:
             return answers
         time.sleep(min(RETRY_S, max(0.0, deadline - time.monotonic())))
 
@@ -88,8 +90,17 @@ def verdict(names: Sequence[str], answers: dict[str, dict[str, Any]]) -> list[st
     return problems
 
 
+def pipeline_names(answers: dict[str, dict[str, Any]]) -> list[str]:
+    """What must answer for the edge to plan: its workers when it runs any, else the three
+    services (and every other service that answered)."""
+    answered = {key.split("/")[0] for key in answers}
+    if WORKER_SERVICE in answered:
+        return sorted(answered)
+    return sorted(answered | set(SERVICE_NAMES))
+
+
 def run(args) -> int:
-    names = args.service or list(SERVICE_NAMES)
+    names = args.service or []
     settings = AgentZenohSettings(connect=args.connect) if args.connect else AgentZenohSettings()
     started = time.monotonic()
     try:
@@ -101,7 +112,7 @@ def run(args) -> int:
         return 1
     for key in sorted(answers):
         print(json.dumps(answers[key], sort_keys=True))
-    problems = verdict(names, answers)
+    problems = verdict(names or pipeline_names(answers), answers)
     for problem in problems:
         print(f"sacplanner health: {problem}", file=sys.stderr)
     return 1 if problems else 0

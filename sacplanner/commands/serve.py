@@ -1,9 +1,11 @@
 """``sacplanner serve``: the edge services in this process until Ctrl-C or SIGTERM.
 
-With no options: all three services, peer mode listening on tcp/127.0.0.1:7447, multicast
-scouting off, the SAC policy as the default planner. `--workers N`: N pipeline worker
-processes sharing the robots instead (services.supervisor). Options override the `SACP_*`
-variables (see services.edge.EdgeSettings), which override the defaults.
+With no options: one pipeline worker process per core (services.supervisor), sharing the
+robots, behind a Zenoh router listening on tcp/127.0.0.1:7447, multicast scouting off, the
+SAC policy as the default planner. `--only NAME` runs the named stages as separate
+services instead (all three: `--only costmap --only waypoint --only inference`). Options
+override the `SACP_*` variables (see services.edge.EdgeSettings), which override the
+defaults.
 """
 
 from __future__ import annotations
@@ -21,16 +23,16 @@ from common.config import ZenohSettings
 from common.grid import MapFormatError
 from services.edge import SERVICE_NAMES, EdgeSettings, run_edge
 from services.inference.registry import PLANNER_NAMES
-from services.supervisor import serve_workers
+from services.supervisor import default_workers, serve_workers
 
 
 def register(sub) -> None:
-    p = sub.add_parser("serve", help="run the edge services (costmap, waypoint, inference)")
+    p = sub.add_parser("serve", help="run the edge: pipeline workers, or the separate services")
     p.add_argument(
         "--only",
         action="append",
         choices=SERVICE_NAMES,
-        help="run only this service (repeatable); default: all three",
+        help="run this stage as a separate service (repeatable) instead of pipeline workers",
     )
     p.add_argument("--map", type=Path, help="static map, ROS map_server YAML (SACP_MAP_PATH)")
     p.add_argument(
@@ -49,8 +51,8 @@ def register(sub) -> None:
         "--workers",
         type=int,
         metavar="N",
-        help="run N pipeline worker processes instead of the three services: each serves its "
-        "share of the robots, a robot's whole pipeline in one process (services.worker)",
+        help="pipeline worker processes (default: one per core): each serves its share of "
+        "the robots, a robot's whole pipeline in one process (services.worker)",
     )
     p.add_argument(
         "--replicas-per-robot",
@@ -100,10 +102,11 @@ def run(args) -> int:
         if args.workers is not None and args.only:
             raise ValueError("--workers runs whole pipelines; it does not combine with --only")
         with stop_on_signals(stop):
-            if args.workers is not None:
-                serve_workers(settings, args.workers, args.replicas_per_robot, stop)
-            else:
+            if args.only:
                 run_edge(settings, args.only, stop)
+            else:
+                workers = args.workers if args.workers is not None else default_workers()
+                serve_workers(settings, workers, args.replicas_per_robot, stop)
     except (FileNotFoundError, MapFormatError, ValueError) as err:
         print(f"sacplanner serve: {err}", file=sys.stderr)
         return 2
