@@ -19,4 +19,5 @@ BENCHES: dict[str, str] = {
     "ros2_latency": "sacplanner.benchmarks.ros2_latency",
     "latency": "sacplanner.benchmarks.latency_bench",
     "fleet": "sacplanner.benchmarks.fleet_bench",
+    "failover": "sacplanner.benchmarks.failover_bench",
 }

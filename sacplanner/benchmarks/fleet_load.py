@@ -376,6 +376,14 @@ class VirtualFleet:
             stages_s={name: np.asarray(values) for name, values in stages.items()},
         )
 
+    def first_answered_after(self, when: float) -> list[float | None]:
+        """For each robot, when it sent the first scan at or after `when` that was answered
+        (time.monotonic()), or None if none was."""
+        self._drain()
+        after = (self._sent >= when) & ~np.isnan(self._rtt)
+        sent = np.where(after, self._sent, np.inf).min(axis=1)
+        return [None if math.isinf(t) else float(t) for t in sent]
+
     def answered_per_robot(self, start: float, end: float) -> list[int]:
         """How many of each robot's scans sent within [start, end) were answered."""
         self._drain()
