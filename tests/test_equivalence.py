@@ -4,8 +4,9 @@ Ten ticks of robot r1 in case C2 (the UNIX maze, with its unexpected box on the 
 recorded from the simulator while the in-process pipeline drives the robot, so the scans and
 poses change from tick to tick. The recorded (LaserScan, Odometry, Goal) sequence then goes
 (i) through the stages as ``sim.runner.ClosedLoop`` composes them and (ii) over Zenoh on
-loopback through the real edge services, one tick at a time so that no tick is dropped as
-stale; the commands must agree tick for tick.
+loopback through the real edge, one tick at a time so that no tick is dropped as stale:
+the three services (Zenoh hops between the stages) and a pipeline worker (the stages
+handing over in memory); the commands must agree tick for tick.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from contextlib import contextmanager
 import msgpack
 import pytest
 import zenoh
-from edgeutil import edge_in_thread
+from edgeutil import edge_in_thread, worker_in_thread
 from netutil import loopback_endpoint
 
 from common import keys
@@ -49,18 +50,11 @@ Tick = tuple[LaserScan, Odometry]
 
 def _messages(frame: SensorFrame, seq: int) -> Tick:
     """The scan and odometry a robot agent sends for one sensor frame."""
-    g, o = frame.geometry, frame.odom
-    header = {"robot_id": ROBOT, "seq": seq, "stamp": frame.stamp}
-    scan = LaserScan(
-        **header,
-        angle_min=g.angle_min,
-        angle_max=g.angle_max,
-        angle_increment=g.angle_increment,
-        range_min=g.range_min,
-        range_max=g.range_max,
-        ranges=frame.ranges,
+    o = frame.odom
+    scan = frame.geometry.to_laserscan(ROBOT, seq, frame.stamp, frame.ranges)
+    odom = Odometry(
+        robot_id=ROBOT, seq=seq, stamp=frame.stamp, x=o.x, y=o.y, yaw=o.yaw, v=o.v, w=o.w
     )
-    odom = Odometry(**header, x=o.x, y=o.y, yaw=o.yaw, v=o.v, w=o.w)
     return scan, odom
 
 
@@ -97,9 +91,13 @@ def recording() -> tuple[Goal, list[Tick]]:
     return goal, ticks
 
 
-@pytest.fixture(scope="module")
-def edge() -> Iterator[str]:
-    """The three services with the C2 map, sp by default and sac on request."""
+EDGES = {"services": len(SERVICE_NAMES), "worker": 1}  # edge kind -> services that answer
+
+
+@pytest.fixture(scope="module", params=sorted(EDGES))
+def edge(request) -> Iterator[tuple[str, int]]:
+    """The three services, or one pipeline worker, with the C2 map, sp by default and sac on
+    request; (endpoint, how many services hold the robot)."""
     endpoint = loopback_endpoint()
     settings = EdgeSettings(
         zenoh=ZenohSettings(listen=[endpoint]),
@@ -109,12 +107,13 @@ def edge() -> Iterator[str]:
         extra_planners=["sac"],
         pair_deadline_ms=60_000.0,  # a slow first forward pass must not drop tick 0
     )
-    with edge_in_thread(settings, wait_s=WAIT_S):
-        yield endpoint
+    serving = edge_in_thread if request.param == "services" else worker_in_thread
+    with serving(settings, wait_s=WAIT_S):
+        yield endpoint, EDGES[request.param]
 
 
 def _robots_seen(session: zenoh.Session) -> dict[str, list[str]]:
-    answers = query_health(session, SERVICE_NAMES, timeout_s=WAIT_S)
+    answers = query_health(session, [], timeout_s=WAIT_S)
     return {h["service"]: h["robots"] for key, h in answers.items() if key.endswith(INSTANCE)}
 
 
@@ -133,9 +132,10 @@ def _robot_session(endpoint: str) -> Iterator[zenoh.Session]:
 
 
 def _distributed_commands(
-    endpoint: str, planner: str, goal: Goal, ticks: list[Tick]
+    edge: tuple[str, int], planner: str, goal: Goal, ticks: list[Tick]
 ) -> list[VelocityCommand]:
     """Publish the ticks as r1 one at a time, each once the previous one was answered."""
+    endpoint, services = edge
     received: queue.Queue[VelocityCommand] = queue.Queue()
     with _robot_session(endpoint) as session:
         token = session.liveliness().declare_token(keys.robot_alive_key(ROBOT))
@@ -156,7 +156,7 @@ def _distributed_commands(
             put[Topic.PLANNER](choice)
             put[Topic.ODOM](encode(odom0))
             seen = _robots_seen(session)
-            return len(seen) == len(SERVICE_NAMES) and all(ROBOT in r for r in seen.values())
+            return len(seen) == services and all(ROBOT in r for r in seen.values())
 
         assert wait_until(primed, time.monotonic() + WAIT_S)
         commands = []
