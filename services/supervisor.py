@@ -4,7 +4,8 @@ Each worker is a process of its own (its own interpreter, so N workers use N cor
 serves its share of the robots (services.sharding). The robots still reach the edge at
 one endpoint: unless the edge itself connects to a router (client mode), this process
 opens a Zenoh router session on the edge's listen endpoints and the workers connect to
-it as clients. Workers of several edge boxes that reach the same Zenoh network share the
+it as clients. One worker (`--workers 1`) runs in this process on the edge's own
+session instead: a router in front of it would only add two hops to every round trip. Workers of several edge boxes that reach the same Zenoh network share the
 robots the same way.
 
 A worker that dies is started again after `RESTART_DELAY_S`; meanwhile its robots are
@@ -64,6 +65,13 @@ def serve_workers(
     if not 1 <= replicas <= workers:
         raise ValueError(f"replicas-per-robot must be in 1..{workers}, got {replicas}")
     stop = stop or threading.Event()
+    if workers == 1:
+        # One worker needs no router in front of it: it serves on the edge's own endpoint,
+        # in this process (a crash ends `serve`; the deployment's restart policy restarts it).
+        run_worker(
+            settings.model_copy(update={"instance": f"{settings.instance}-w0"}), 1, stop, ready
+        )
+        return
     context = multiprocessing.get_context("spawn")  # no forked Zenoh or torch threads
     with ExitStack() as stack:
         if settings.zenoh.mode != "client":
@@ -144,6 +152,9 @@ def _worker_main(settings_json: dict, replicas: int, ready: Any) -> None:
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s %(levelname)s %(processName)s %(name)s: %(message)s"
     )
+    # One worker per core: the policy's forward pass on one thread (read when torch loads,
+    # which is later, with the policy), so N workers do not each spread over N cores.
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())

@@ -36,6 +36,7 @@ from sacplanner.benchmarks.fleet_bench import (
 )
 from sacplanner.benchmarks.fleet_load import EncodedTicks, VirtualFleet, plan_fleet
 from sacplanner.benchmarks.latency_bench import _process_cpu_s
+from services.sharding import owners
 from sim.recording import ReplayDriver, load, load_or_record, record, save
 
 pytestmark = pytest.mark.timeout(60)
@@ -149,19 +150,21 @@ def test_every_virtual_robot_gets_answers_whose_round_trips_it_measures(edge, re
     assert np.median(window.stages_s["edge"]) < np.median(window.round_trips_s)
 
 
-def test_refused_robots_are_counted_against_workers_that_admit_two(recording, monkeypatch):
-    """`serve --workers 1` capped at two robots, four virtual robots: two served, two refused;
-    the edge's CPU is its process tree's, the worker's included."""
-    monkeypatch.setenv("SACP_ADMISSION__MAX_ROBOTS", "2")
+def test_refused_robots_are_counted_against_workers_that_admit_one_each(recording, monkeypatch):
+    """`serve --workers 2` capped at one robot a worker, four virtual robots: one served by
+    each worker that owns any, the rest refused; the edge's CPU is its process tree's, the
+    workers' included."""
+    monkeypatch.setenv("SACP_ADMISSION__MAX_ROBOTS", "1")
     endpoint = loopback_endpoint()
-    process = PinnedEdge(endpoint, ["--planner", "sp", "--workers", "1"])
+    process = PinnedEdge(endpoint, ["--planner", "sp", "--workers", "2", "--instance", "fleet"])
     robots = plan_fleet([EncodedTicks.of(recording)], 4, RATE, seed=5)
+    served = len({owners(r.robot_id, ["fleet-w0", "fleet-w1"])[0] for r in robots})
     try:
         with open_session_retrying(_client(endpoint), timeout_s=WAIT_S) as session:
             wait_for_edge(session, process)
             with VirtualFleet(session, robots, RATE, max_ticks=200, planner="sp") as fleet:
                 assert wait_until(
-                    lambda: fleet.window(0.0, math.inf).refused_robots == 2,
+                    lambda: fleet.window(0.0, math.inf).refused_robots == 4 - served,
                     time.monotonic() + WAIT_S,
                 )
                 start = time.monotonic()
@@ -172,10 +175,11 @@ def test_refused_robots_are_counted_against_workers_that_admit_two(recording, mo
     finally:
         process.close()
     window = fleet.window(start, end)
-    assert window.refused_robots == 2
-    assert sum(n > 0 for n in fleet.answered_per_robot(start, end)) == 2
-    # The served half answered (a loaded machine may drop a late few), the refused half not.
-    assert 0.6 * window.scans / 2 <= window.answered <= window.scans / 2 + 2
+    assert window.refused_robots == 4 - served
+    assert sum(n > 0 for n in fleet.answered_per_robot(start, end)) == served
+    # The served answered (a loaded machine may drop a late few), the refused not.
+    share = window.scans * served / 4
+    assert 0.6 * share <= window.answered <= share + 2
     assert tree > alone, "the worker process's CPU is counted"
 
 
