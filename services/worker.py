@@ -149,7 +149,8 @@ class PipelineWorker(ZenohService):
 
     def _on_workers_changed(self, _workers: frozenset[str]) -> None:
         with self._lock:
-            leaving = [rid for rid in self._served if not self.membership.owns(rid)]
+            held = self._served | set(self.admission.admitted)
+            leaving = [rid for rid in held if not self.membership.owns(rid)]
         for robot_id in leaving:
             self._ticks.discard(robot_id)
             self.admission.release(robot_id)

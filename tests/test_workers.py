@@ -314,3 +314,13 @@ def test_the_edges_health_asks_for_its_workers_or_else_the_three_services():
     assert pipeline_names(workers) == ["worker"]
     assert pipeline_names({"costmap/a": {}}) == ["costmap", "inference", "waypoint"]
     assert pipeline_names({}) == ["costmap", "inference", "waypoint"]
+
+
+def test_a_robot_that_moves_to_another_worker_frees_its_admission_slot_here():
+    endpoint = loopback_endpoint()
+    with _router(endpoint), _worker(endpoint, "wa", AdmissionParams(max_robots=1)) as worker:
+        robot = next(r for r in FLEET if owners(r, ["wa", "wb"])[0] == "wb")
+        assert worker.admission.admit(robot)  # admitted while it was this worker's alone
+        worker.membership.join("wb")  # the robot's highest-weight worker arrives
+        assert worker.admission.admitted == []
+        assert worker.admission.admit("another")
