@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "average",
     "bench",
     "scenarios",
+    "barn",
     "serve",
     "router",
     "goal",
