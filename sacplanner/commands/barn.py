@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -118,10 +119,12 @@ def summarise(rows: list[dict]) -> dict:
 def run(args) -> int:
     from common.robot import DEFAULT_ROBOT
     from robot_agent.shield import SafetyShield
+    from sacplanner.benchmarks.common import machine
     from services.inference.registry import make_planner
     from sim.runner import ClosedLoop
     from sim.scenarios.barn import BarnFileMissing, BarnWorlds, barn_score, optimal_path_length
 
+    started = time.monotonic()
     try:
         worlds = parse_worlds(args.worlds)
         barn = BarnWorlds(args.cylinders)
@@ -191,9 +194,14 @@ def run(args) -> int:
             "v_max": v_max,
             "cylinders": str(barn.path),
         }
-        args.json.write_text(
-            json.dumps({"planners": table, "runs": rows, "settings": settings}, indent=2)
-        )
+        report = {
+            "planners": table,
+            "runs": rows,
+            "settings": settings,
+            "machine": machine(),  # its load average: the runs share the CPU with what else ran
+            "wall_s": round(time.monotonic() - started, 1),
+        }
+        args.json.write_text(json.dumps(report, indent=2) + "\n")
     if args.figures:
         _figures(args.figures, barn, rows, results)
         print(f"figures in {args.figures}")
