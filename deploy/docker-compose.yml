@@ -3,6 +3,9 @@
 #
 #   docker compose -f deploy/docker-compose.yml up -d --build          # router + services
 #   docker compose -f deploy/docker-compose.yml --profile sim up -d --scale sim-robot=3
+#   docker compose -f deploy/docker-compose.yml --profile workers up -d router edge --scale edge=2
+#                                        # pipeline workers sharing the robots, instead of the
+#                                        # three services (insecure router only, for now)
 #
 # This file runs the INSECURE router (deploy/zenoh/router.json5): for a lab or an isolated
 # robot network. Add docker-compose.secure.yml for user/password authentication and access
@@ -88,6 +91,23 @@ services:
     healthcheck:
       <<: *healthcheck
       test: ["CMD", "sacplanner", "health", "--service", "inference", "--timeout", "5"]
+
+  # Pipeline workers: `--profile workers up -d router edge --scale edge=N`, instead of the three
+  # services above. Each replica is one worker (a robot's whole pipeline in one process); the
+  # replicas share the robots by rendezvous hashing of the robot ids over their liveliness
+  # tokens (instance <container hostname>-<pid>-w0) and take over a stopped one's robots.
+  edge:
+    <<: *sacplanner
+    profiles: [workers]
+    command: ["serve", "--workers", "1"]
+    environment:
+      SACP_ZENOH__MODE: client
+      SACP_ZENOH__CONNECT: tcp/router:7447
+      SACP_ZENOH__CONFIG_FILE: /etc/sacplanner/zenoh/client.json5
+      SACP_PLANNER: ${SACP_PLANNER:-sac}
+    healthcheck:
+      <<: *healthcheck
+      test: ["CMD", "sacplanner", "health", "--service", "worker", "--timeout", "5"]
 
   # Simulated robots: `--profile sim up --scale sim-robot=N`. Each replica is one robot in its
   # own simulated world; its id is sim-<container hostname>, unique per replica.

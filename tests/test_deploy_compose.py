@@ -44,6 +44,7 @@ ZENOH_IMAGE = "eclipse/zenoh:1.10.2"
 ROUTER = "router"
 SIM = "sim-robot"
 EDGE_SERVICES = tuple(SERVICE_NAMES)  # costmap, waypoint, inference: compose services too
+WORKERS = "edge"  # the pipeline workers' compose service (profile "workers")
 IMAGE_ENTRYPOINT = ["sacplanner"]
 SAMPLE_HOSTNAME = "3f2a9c1d7e4b"  # what Docker sets HOSTNAME to: the short container id
 
@@ -291,14 +292,15 @@ def test_interpolation_follows_compose():
 
 
 def test_the_stack_is_a_router_the_three_services_and_the_sim_robots(compose):
-    assert set(compose["services"]) == {ROUTER, *EDGE_SERVICES, SIM}
+    assert set(compose["services"]) == {ROUTER, *EDGE_SERVICES, SIM, WORKERS}
     assert compose["services"][SIM]["profiles"] == ["sim"]
+    assert compose["services"][WORKERS]["profiles"] == ["workers"], "not beside the services"
     for name in (ROUTER, *EDGE_SERVICES):
         assert "profiles" not in compose["services"][name], f"{name} must start by default"
 
 
 def test_every_project_service_is_built_from_the_one_dockerfile(compose):
-    for name in (*EDGE_SERVICES, SIM):
+    for name in (*EDGE_SERVICES, SIM, WORKERS):
         service = compose["services"][name]
         build = service["build"]
         assert (DEPLOY / build["context"]).resolve() == ROOT
@@ -316,6 +318,19 @@ def test_each_service_runs_serve_only_itself_in_client_mode(compose, name):
     settings = edge_settings_from(compose["services"][name]["environment"], args)
     assert settings.zenoh.mode == "client"
     assert settings.zenoh.connect == [f"tcp/{ROUTER}:7447"]
+
+
+def test_the_workers_scale_as_one_worker_per_replica_in_client_mode(compose):
+    service = compose["services"][WORKERS]
+    args = parse_cli(service_argv(service))
+    assert args.command == "serve" and args.workers == 1 and not args.only
+    settings = edge_settings_from(service["environment"], args)
+    assert settings.zenoh.mode == "client"
+    assert settings.zenoh.connect == [f"tcp/{ROUTER}:7447"]
+    assert "SACP_INSTANCE" not in service["environment"], "each replica names itself"
+    assert "container_name" not in service and "ports" not in service, "or it cannot scale"
+    check = parse_cli(service["healthcheck"]["test"][2:])
+    assert check.command == "health" and check.service == ["worker"]
 
 
 def edge_settings_from(environment: dict[str, str], args: argparse.Namespace) -> EdgeSettings:
@@ -382,7 +397,7 @@ def test_the_image_sacp_variables_set_real_serve_settings():
 def test_every_sacp_variable_sets_a_real_settings_field(compose, secure):
     checked = 0
     for model in (compose, secure):
-        for name in (*EDGE_SERVICES, SIM):
+        for name in (*EDGE_SERVICES, SIM, WORKERS):
             service = model["services"][name]
             args = parse_cli(service_argv(service))
             settings_class = settings_model(args)
@@ -456,7 +471,7 @@ def test_only_the_router_publishes_a_port_and_only_7447(compose):
 def test_the_services_network_is_internal(compose):
     networks = compose["networks"]
     assert networks["edge"]["internal"] is True
-    for name in (*EDGE_SERVICES, SIM):
+    for name in (*EDGE_SERVICES, SIM, WORKERS):
         assert compose["services"][name]["networks"] == ["edge"], name
     assert set(compose["services"][ROUTER]["networks"]) == {"edge", "robots"}
     assert networks["robots"].get("internal") is not True, "published ports need egress"
@@ -497,7 +512,7 @@ def test_the_router_config_is_mounted_and_parses(compose, secure, secure_mode):
         assert config_json(config, "access_control/default_permission") == "deny"
 
 
-@pytest.mark.parametrize("name", [*EDGE_SERVICES, SIM])
+@pytest.mark.parametrize("name", [*EDGE_SERVICES, SIM, WORKERS])
 def test_the_client_config_each_service_reads_is_in_the_image(compose, name):
     service = compose["services"][name]
     path = host_path(service["environment"]["SACP_ZENOH__CONFIG_FILE"], bind_mounts(service))

@@ -43,6 +43,7 @@ from test_deploy_compose import (
     ROUTER,
     SECURE,
     SIM,
+    WORKERS,
     ZENOH_IMAGE,
     bind_mounts,
     host_path,
@@ -364,5 +365,35 @@ def test_two_inference_replicas_behind_a_second_router_of_a_mesh(tmp_path):
         assert summary["dropped"].get("duplicate", 0) > summary["accepted"] / 4, summary
         for replica in replicas:
             assert stack.stop(replica)[0] == 0, replica.tail()
+    finally:
+        stack.kill_all()
+
+
+def test_two_replicas_of_the_workers_service_share_two_sim_robots(tmp_path):
+    """`--profile workers up -d router edge --scale edge=2`: two pipeline workers, each robot
+    served by exactly one of them, both robots at their goals."""
+    model = load_compose(COMPOSE, env=planner_env())
+    stack = LocalStack(model, tmp_path)
+    try:
+        stack.start_router()
+        assert stack.healthcheck(WORKERS) == 1, "no worker serves yet"
+        workers = [stack.start_service(WORKERS, replica=i) for i in (1, 2)]
+        stack.wait_healthy((WORKERS,), HEALTHY_WITHIN_S)
+        robot_ids = {f"sim-{host}" for host in ROBOT_HOSTS}
+        with zenoh.open(observer_config(stack, secure=False)) as observer:
+            watch = StatusWatch(observer)
+            robots = [stack.start_robot(host) for host in ROBOT_HOSTS]
+            reached = watch.wait_all(robot_ids, "goal_reached", GOAL_WITHIN_S)
+            stack.assert_running()
+            assert reached, f"last states: {watch.states}\n" + "\n".join(
+                p.tail() for p in stack.processes
+            )
+            replies = observer.get(keys.service_health_wildcard("worker"), timeout=5.0)
+            health = [json.loads(r.ok.payload.to_bytes()) for r in replies if r.ok is not None]
+        assert len(health) == 2, health
+        owned = [set(h["owned"]) for h in health]
+        assert owned[0] | owned[1] == robot_ids and not owned[0] & owned[1], owned
+        for process in [*robots, *workers]:
+            assert stack.stop(process)[0] == 0, process.tail()
     finally:
         stack.kill_all()
