@@ -42,6 +42,16 @@ services:
         read_only: true
         bind: { create_host_path: false }
 
+  edge:
+    environment:
+      SACP_ZENOH__CONFIG_FILE: /etc/sacplanner/zenoh/secret.json5
+    volumes:
+      - type: bind
+        source: ./zenoh/clients/worker.json5
+        target: /etc/sacplanner/zenoh/secret.json5
+        read_only: true
+        bind: { create_host_path: false }
+
   # Simulated robots log in as user `sim`, which may act only as robots sim-*.
   sim-robot:
     environment:

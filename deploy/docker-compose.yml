@@ -5,7 +5,7 @@
 #   docker compose -f deploy/docker-compose.yml --profile sim up -d --scale sim-robot=3
 #   docker compose -f deploy/docker-compose.yml --profile workers up -d router edge --scale edge=2
 #                                        # pipeline workers sharing the robots, instead of the
-#                                        # three services (insecure router only, for now)
+#                                        # three services
 #
 # This file runs the INSECURE router (deploy/zenoh/router.json5): for a lab or an isolated
 # robot network. Add docker-compose.secure.yml for user/password authentication and access

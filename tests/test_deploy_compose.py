@@ -523,12 +523,12 @@ def test_the_client_config_each_service_reads_is_in_the_image(compose, name):
     assert config_json(config, "transport/auth/usrpwd/user") is None
 
 
-@pytest.mark.parametrize("name", [*EDGE_SERVICES, SIM])
+@pytest.mark.parametrize("name", [*EDGE_SERVICES, SIM, WORKERS])
 def test_secure_mode_mounts_each_service_its_own_credentials(secure, name):
     service = secure["services"][name]
     mounts = bind_mounts(service)
     path = host_path(service["environment"]["SACP_ZENOH__CONFIG_FILE"], mounts)
-    user = "sim" if name == SIM else name
+    user = {SIM: "sim", WORKERS: "worker"}.get(name, name)
     assert path == DEPLOY / "zenoh" / "clients" / f"{user}.json5"
     (volume,) = [v for v in service["volumes"] if isinstance(v, dict)]
     assert volume["read_only"] is True

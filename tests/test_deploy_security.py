@@ -44,7 +44,16 @@ MAKE_CREDENTIALS = ZENOH_DIR / "make-credentials.sh"
 SHIPPED_ROBOTS = ("r1", "r2", "r3")
 PASSWORDS = {
     user: f"test-{user}-pw"
-    for user in (*SHIPPED_ROBOTS, "costmap", "waypoint", "inference", "ops", "router", "sim")
+    for user in (
+        *SHIPPED_ROBOTS,
+        "costmap",
+        "waypoint",
+        "inference",
+        "worker",
+        "ops",
+        "router",
+        "sim",
+    )
 }
 WAIT_S = 5.0  # an allowed message arrives well within this
 NOT_RECEIVED_S = 1.5  # a denied one has not arrived after this
@@ -302,9 +311,30 @@ def test_only_the_inference_service_may_publish_commands(login):
 def test_a_service_cannot_publish_robot_sensor_data(login):
     costmap = Inbox(login("costmap"), keys.robot_wildcard(Topic.SCAN))
     assert put_until(login("r1"), scan("r1"), costmap)  # control
-    for service in ("inference", "waypoint"):
+    for service in ("inference", "waypoint", "worker"):
         put_for(login(service), scan("r2"), 0.7)
     assert costmap.received() == {scan("r1")}
+
+
+def test_a_worker_reads_scans_answers_with_commands_and_refusals_and_sees_other_workers(login):
+    worker = login("worker")
+    scans = Inbox(worker, keys.robot_wildcard(Topic.SCAN))
+    assert put_until(login("r1"), scan("r1"), scans)
+    for topic in (Topic.CMD_VEL, Topic.REFUSAL):
+        robot = Inbox(login("r1"), keys.robot_key("r1", topic))
+        assert put_until(worker, keys.robot_key("r1", topic), robot), topic
+    # Only an edge answers a robot: r2 may not refuse r1 (nor publish any refusal).
+    observer = Inbox(login("ops"), keys.robot_wildcard(Topic.REFUSAL))
+    assert put_until(worker, keys.robot_key("r1", Topic.REFUSAL), observer)  # control
+    put_for(login("r2"), keys.robot_key("r1", Topic.REFUSAL))
+    assert observer.received(DENIED) == set()
+    # Workers share the robots by watching each other's liveliness tokens.
+    tokens: queue.Queue[str] = queue.Queue()
+    worker.liveliness().declare_subscriber(
+        keys.service_alive_wildcard("worker"), lambda s: tokens.put(str(s.key_expr)), history=True
+    )
+    login("worker").liveliness().declare_token(keys.service_alive_key("worker", "w2"))
+    assert tokens.get(timeout=WAIT_S) == keys.service_alive_key("worker", "w2")
 
 
 def test_the_sim_user_acts_only_as_sim_robots(login):
@@ -345,7 +375,17 @@ def test_generated_credentials_work_and_survive_adding_a_robot(tmp_path):
     result = make_credentials(tmp_path, "-d", str(tmp_path / "credentials.txt"), "2")
     assert result.returncode == 0, result.stderr
     first = read_credentials(tmp_path / "credentials.txt")
-    assert set(first) == {"r1", "r2", "costmap", "waypoint", "inference", "ops", "router", "sim"}
+    assert set(first) == {
+        "r1",
+        "r2",
+        "costmap",
+        "waypoint",
+        "inference",
+        "worker",
+        "ops",
+        "router",
+        "sim",
+    }
     assert len(set(first.values())) == len(first), "one random password each"
     assert all(len(pw) >= 24 for pw in first.values())
     assert os.stat(tmp_path / "credentials.txt").st_mode & 0o077 == 0

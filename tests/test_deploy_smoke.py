@@ -369,18 +369,17 @@ def test_two_inference_replicas_behind_a_second_router_of_a_mesh(tmp_path):
         stack.kill_all()
 
 
-def test_two_replicas_of_the_workers_service_share_two_sim_robots(tmp_path):
+def run_workers(model: dict[str, Any], workdir: Path, zenoh_dir: Path, secure: bool) -> None:
     """`--profile workers up -d router edge --scale edge=2`: two pipeline workers, each robot
     served by exactly one of them, both robots at their goals."""
-    model = load_compose(COMPOSE, env=planner_env())
-    stack = LocalStack(model, tmp_path)
+    stack = LocalStack(model, workdir, zenoh_dir)
     try:
         stack.start_router()
         assert stack.healthcheck(WORKERS) == 1, "no worker serves yet"
         workers = [stack.start_service(WORKERS, replica=i) for i in (1, 2)]
         stack.wait_healthy((WORKERS,), HEALTHY_WITHIN_S)
         robot_ids = {f"sim-{host}" for host in ROBOT_HOSTS}
-        with zenoh.open(observer_config(stack, secure=False)) as observer:
+        with zenoh.open(observer_config(stack, secure)) as observer:
             watch = StatusWatch(observer)
             robots = [stack.start_robot(host) for host in ROBOT_HOSTS]
             reached = watch.wait_all(robot_ids, "goal_reached", GOAL_WITHIN_S)
@@ -397,3 +396,13 @@ def test_two_replicas_of_the_workers_service_share_two_sim_robots(tmp_path):
             assert stack.stop(process)[0] == 0, process.tail()
     finally:
         stack.kill_all()
+
+
+def test_two_replicas_of_the_workers_service_share_two_sim_robots(tmp_path):
+    run_workers(load_compose(COMPOSE, env=planner_env()), tmp_path, DEPLOY / "zenoh", False)
+
+
+@pytest.mark.skipif(shutil.which("bash") is None, reason="make-credentials.sh needs bash")
+def test_the_secure_workers_share_two_sim_robots(tmp_path, secure_zenoh_dir):
+    model = load_compose(COMPOSE, SECURE, env=planner_env())
+    run_workers(model, tmp_path, secure_zenoh_dir, secure=True)
