@@ -5,8 +5,9 @@ serves its share of the robots (services.sharding). The robots still reach the e
 one endpoint: unless the edge itself connects to a router (client mode), this process
 opens a Zenoh router session on the edge's listen endpoints and the workers connect to
 it as clients. One worker (`--workers 1`) runs in this process on the edge's own
-session instead: a router in front of it would only add two hops to every round trip. Workers of several edge boxes that reach the same Zenoh network share the
-robots the same way.
+session instead: a router in front of it would only add two hops to every round trip.
+Workers of several edge boxes that reach the same Zenoh network share the robots the
+same way.
 
 A worker that dies is started again after `RESTART_DELAY_S`; meanwhile its robots are
 served by the others, which see its liveliness token go. On stop every worker is asked to
