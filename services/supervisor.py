@@ -26,8 +26,10 @@ from contextlib import ExitStack
 from typing import Any
 
 from common.config import ZenohSettings
+from common.grid import load_map
 from common.transport import open_session
 from services.edge import EdgeSettings, run_worker
+from services.inference.registry import check_planners
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +37,10 @@ RESTART_DELAY_S = 1.0
 STOP_TIMEOUT_S = 10.0
 WATCH_PERIOD_S = 0.2
 READY_TIMEOUT_S = 120.0  # a worker loads the policy (torch) before it serves
+
+
+class WorkerStartError(RuntimeError):
+    """A worker process exited, or did not serve in time, before the edge was up."""
 
 
 def default_workers() -> int:
@@ -66,6 +72,7 @@ def serve_workers(
     if not 1 <= replicas <= workers:
         raise ValueError(f"replicas-per-robot must be in 1..{workers}, got {replicas}")
     stop = stop or threading.Event()
+    _preflight(settings)
     if workers == 1:
         # One worker needs no router in front of it: it serves on the edge's own endpoint,
         # in this process (a crash ends `serve`; the deployment's restart policy restarts it).
@@ -85,7 +92,7 @@ def serve_workers(
             slot.start()
         stack.callback(lambda: [slot.stop() for slot in slots])
         if not all(slot.wait_ready(READY_TIMEOUT_S) for slot in slots):
-            raise RuntimeError("a worker did not start serving; see its log above")
+            raise WorkerStartError("a worker did not start serving; see its log above")
         log.info("%d workers serving, %d replica(s) per robot", workers, replicas)
         if ready is not None:
             ready.set()
@@ -146,6 +153,14 @@ class _WorkerSlot:
         if self.process.is_alive():
             self.process.kill()
             self.process.join()
+
+
+def _preflight(settings: EdgeSettings) -> None:
+    """Fail here, with the reason, on what would make every worker fail to start: a map
+    that does not load, a planner that does not exist, a policy file that is not there."""
+    if settings.map_path is not None:
+        load_map(settings.map_path)
+    check_planners(settings.planner_names(), settings.policy_path)
 
 
 def _worker_main(settings_json: dict, replicas: int, ready: Any) -> None:

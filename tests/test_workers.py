@@ -324,3 +324,10 @@ def test_a_robot_that_moves_to_another_worker_frees_its_admission_slot_here():
         worker.membership.join("wb")  # the robot's highest-weight worker arrives
         assert worker.admission.admitted == []
         assert worker.admission.admit("another")
+
+
+def test_serve_with_workers_refuses_a_missing_policy_before_starting_any(tmp_path, capsys):
+    missing = tmp_path / "missing.pt"
+    argv = ["serve", "--workers", "2", "--policy", str(missing), "--listen", loopback_endpoint()]
+    assert cli_main(argv) == 2
+    assert f"SAC policy checkpoint not found: {missing}" in capsys.readouterr().err

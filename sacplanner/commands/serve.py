@@ -23,7 +23,7 @@ from common.config import ZenohSettings
 from common.grid import MapFormatError
 from services.edge import SERVICE_NAMES, EdgeSettings, run_edge
 from services.inference.registry import PLANNER_NAMES
-from services.supervisor import default_workers, serve_workers
+from services.supervisor import WorkerStartError, default_workers, serve_workers
 
 
 def register(sub) -> None:
@@ -110,6 +110,9 @@ def run(args) -> int:
     except (FileNotFoundError, MapFormatError, ValueError) as err:
         print(f"sacplanner serve: {err}", file=sys.stderr)
         return 2
+    except WorkerStartError as err:
+        print(f"sacplanner serve: {err}", file=sys.stderr)
+        return 1
     except zenoh.ZError as err:  # e.g. the listen port is taken by another edge
         print(f"sacplanner serve: cannot open the Zenoh session: {err}", file=sys.stderr)
         return 1

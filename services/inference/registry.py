@@ -35,6 +35,16 @@ def make_planner(
     raise ValueError(f"unknown planner {name!r}, choose one of {', '.join(PLANNER_NAMES)}")
 
 
+def check_planners(names: list[str], policy_path: str | Path | None = None) -> None:
+    """Refuse, before anything loads, planner names that do not exist and a policy file
+    given that is not there (what `make_planner` would fail on later, in a worker)."""
+    unknown = [name for name in names if name not in PLANNER_NAMES]
+    if unknown:
+        raise ValueError(f"unknown planner(s) {unknown}, choose from {', '.join(PLANNER_NAMES)}")
+    if "sac" in names and policy_path is not None:
+        _require_policy(Path(policy_path))
+
+
 def _sac_planner(policy_path: str | Path | None) -> LocalPlanner:
     if policy_path is not None:
         _require_policy(Path(policy_path))  # before importing torch: a typo fails fast
