@@ -27,10 +27,7 @@ import logging
 import math
 import os
 import queue
-import signal
-import subprocess
 import sys
-import tempfile
 import time
 from collections import defaultdict
 from concurrent.futures import ThreadPoolExecutor
@@ -41,6 +38,7 @@ import numpy as np
 
 from common.stats import percentiles_ms
 from sacplanner.benchmarks.common import loopback_endpoint
+from sacplanner.benchmarks.fleet_bench import PinnedEdge
 
 DESCRIPTION = "fleet scan->command round trip on a `sacplanner serve` edge vs the Zenoh floor, ms"
 
@@ -121,7 +119,7 @@ def _run_fleet(size: int, args) -> dict[str, Any]:
         zenoh=AgentZenohSettings(connect=[endpoint]), rate_hz=args.rate, planner=args.planner
     )
     with ExitStack() as stack:
-        edge = EdgeProcess(endpoint, args.planner)
+        edge = PinnedEdge(endpoint, ["--planner", args.planner, "--instance", EDGE_INSTANCE])
         stack.callback(edge.close)
         observer = stack.enter_context(
             open_session_retrying(ZenohSettings(listen=[], connect=[endpoint]), timeout_s=30)
@@ -296,34 +294,7 @@ class TraceCollector:
 # -- the edge ------------------------------------------------------------------------------------
 
 
-class EdgeProcess:
-    """`sacplanner serve` listening on an endpoint, its stderr kept for when it dies early."""
-
-    def __init__(self, endpoint: str, planner: str):
-        command = [sys.executable, "-m", "sacplanner.cli", "serve", "--planner", planner]
-        command += ["--listen", endpoint, "--instance", EDGE_INSTANCE]
-        self._log = tempfile.TemporaryFile("w+")  # noqa: SIM115 - closed by close()
-        self._process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=self._log)
-        self.pid = self._process.pid
-
-    def check_running(self) -> None:
-        if self._process.poll() is not None:
-            self._log.seek(0)
-            tail = self._log.read()[-2000:]
-            raise RuntimeError(f"the edge exited with {self._process.returncode}:\n{tail}")
-
-    def close(self) -> None:
-        if self._process.poll() is None:
-            self._process.send_signal(signal.SIGINT)  # a clean shutdown undeclares its tokens
-            try:
-                self._process.wait(10)
-            except subprocess.TimeoutExpired:
-                self._process.kill()
-                self._process.wait()
-        self._log.close()
-
-
-def _wait_for_inference(session, edge: EdgeProcess) -> None:
+def _wait_for_inference(session, edge: PinnedEdge) -> None:
     """Block until the edge plans: its inference service or its workers announced themselves
     (a worker's instance is EDGE_INSTANCE-w<k>)."""
     from common import keys
