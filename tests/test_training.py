@@ -455,3 +455,15 @@ def test_a_run_whose_network_input_is_not_the_envs_stacked_state_is_refused(tmp_
     ):
         Trainer(replace(cfg, agent=replace(cfg.agent, network=net)), tmp_path / "run", seed=0)
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("obs", ["polar", "cart_rotated", "cart_channel"])
+def test_the_network_input_is_the_envs_observation_for_every_preset(obs):
+    from training.env import PolarNavEnv
+    from training.presets import PRESETS, preset, with_network_input
+
+    for name in PRESETS:
+        cfg = preset(name)
+        cfg = with_network_input(replace(cfg, env=cfg.env.model_copy(update={"obs": obs})))
+        env = PolarNavEnv(cfg.env)
+        assert cfg.agent.network.obs_shape == env.observation_space.shape, (name, obs)

@@ -62,6 +62,19 @@ class EnvParams(BaseModel):
     generator: GeneratorParams = Field(default_factory=GeneratorParams)
 
 
+def _state_params(p: EnvParams) -> StateParams:
+    """The state image's parameters (a LiDAR observation still builds the polar state)."""
+    return p.state.model_copy(update={"kind": "polar" if p.obs == "lidar" else p.obs})
+
+
+def observation_shape(p: EnvParams) -> tuple[int, ...]:
+    """The shape of the env's (stacked) observation: the network's input."""
+    if p.obs == "lidar":
+        return ((p.lidar.beams + 3) * p.frame_stack,)
+    c, h, w = StateBuilder(_state_params(p)).shape
+    return (c * p.frame_stack, h, w)
+
+
 class PolarNavEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 5}
 
@@ -75,8 +88,7 @@ class PolarNavEnv(gym.Env):
             params = EnvParams(**{**params.model_dump(), **overrides})
         self.params = p = params
         self.render_mode = render_mode
-        kind = "polar" if p.obs == "lidar" else p.obs
-        self.state_builder = StateBuilder(p.state.model_copy(update={"kind": kind}))
+        self.state_builder = StateBuilder(_state_params(p))
         self.lidar = Lidar(p.lidar)
         self.generator = TrainingScenarioGenerator(p.generator, p.costmap)
         lim = p.limits
@@ -85,11 +97,9 @@ class PolarNavEnv(gym.Env):
             np.array([lim.v_max, lim.w_max], np.float32),
         )
         if p.obs == "lidar":
-            n = p.lidar.beams + 3
-            self.observation_space = gym.spaces.Box(-1.0, 1.0, (n * p.frame_stack,), np.float32)
+            self.observation_space = gym.spaces.Box(-1.0, 1.0, observation_shape(p), np.float32)
         else:
-            c, h, w = self.state_builder.shape
-            self.observation_space = gym.spaces.Box(0, 255, (c * p.frame_stack, h, w), np.uint8)
+            self.observation_space = gym.spaces.Box(0, 255, observation_shape(p), np.uint8)
         self._seed = 0
         self._index = 0
         self.episode: Episode | None = None

@@ -11,7 +11,7 @@ from services.inference.policy import NetworkConfig
 from sim.scenarios.training import GeneratorParams
 from training.agent import AgentConfig
 from training.demos import ExpertParams
-from training.env import EnvParams
+from training.env import EnvParams, observation_shape
 
 
 @dataclass
@@ -55,9 +55,7 @@ class TrainConfig:
 
 def _paper() -> TrainConfig:
     """The paper's 2x68x116 state, stride-1 convolutions and 4 x 1024 MLPs, DrQ at +-4 px."""
-    net = NetworkConfig(
-        obs_shape=(2, 68, 116), conv_strides=(1, 1, 1, 1), hidden_dim=1024, mlp_layers=4
-    )
+    net = NetworkConfig(conv_strides=(1, 1, 1, 1), hidden_dim=1024, mlp_layers=4)
     env = EnvParams(state=StateParams(n_range=116, n_angle=68))
     return TrainConfig(agent=AgentConfig(algo="drq", network=net, pad=4, k_aug=2, m_aug=2), env=env)
 
@@ -75,9 +73,7 @@ def _edge_cpu() -> TrainConfig:
     # collisions with a pedestrian, 19 timeouts turning back and forth before a box or a wall;
     # two: 98.6%, 3 collisions with a pedestrian (docs/results.md).
     frames = 2
-    net = NetworkConfig(
-        obs_shape=(2 * frames, 64, 32), conv_strides=(2, 2, 1, 1), hidden_dim=256, mlp_layers=3
-    )
+    net = NetworkConfig(conv_strides=(2, 2, 1, 1), hidden_dim=256, mlp_layers=3)
     agent = AgentConfig(
         algo="drq",
         network=net,
@@ -137,7 +133,6 @@ def _edge_cpu_pure() -> TrainConfig:
         cfg,
         agent=replace(
             cfg.agent,
-            network=replace(cfg.agent.network, obs_shape=(2, 64, 32)),
             alpha_min=0.0,
             bc_weight=0.0,
             bc_filtered_weight=0.0,
@@ -183,4 +178,14 @@ PRESETS = {
 def preset(name: str) -> TrainConfig:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
-    return replace(PRESETS[name](), name=name)
+    return with_network_input(replace(PRESETS[name](), name=name))
+
+
+def with_network_input(cfg: TrainConfig) -> TrainConfig:
+    """`cfg` with its network's input shape that of the env's observation (derived, never
+    written by hand: change the state or the stacking and the network follows)."""
+    shape = observation_shape(cfg.env)
+    if len(shape) != 3:  # a LiDAR vector: the image network does not take it
+        return cfg
+    network = replace(cfg.agent.network, obs_shape=shape)
+    return replace(cfg, agent=replace(cfg.agent, network=network))

@@ -49,7 +49,7 @@ def _probe(args, n_angle: int, n_range: int, gamma: float, pad: int) -> dict[str
     from training.demos import expert_action
     from training.env import PolarNavEnv
     from training.evaluate import run_episodes
-    from training.presets import preset
+    from training.presets import preset, with_network_input
     from training.replay import ReplayBuffer
 
     cfg = preset("edge-cpu")
@@ -57,7 +57,8 @@ def _probe(args, n_angle: int, n_range: int, gamma: float, pad: int) -> dict[str
         update={"n_angle": n_angle, "n_range": n_range, "cost_gamma": gamma}
     )
     env_params = cfg.env.model_copy(update={"state": state})
-    net = replace(cfg.agent.network, obs_shape=(2, n_angle, n_range))
+    one_state = env_params.model_copy(update={"frame_stack": 1})  # it clones single states
+    net = with_network_input(replace(cfg, env=one_state)).agent.network
     agent = SACAgent(replace(cfg.agent, network=net, pad=pad), "cpu", 0)
     labels = ReplayBuffer(200_000, net.obs_shape, None, fields=("obs", "action"))
     rng = np.random.default_rng(0)

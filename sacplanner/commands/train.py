@@ -30,7 +30,7 @@ def register(sub) -> None:
 
 
 def build_config(args):
-    from training.presets import preset
+    from training.presets import preset, with_network_input
 
     cfg = preset(args.preset)
     agent = replace(cfg.agent, algo=args.algo)
@@ -40,13 +40,7 @@ def build_config(args):
         cfg = replace(cfg, episodes=args.episodes)
     if args.checkpoint_every is not None:
         cfg = replace(cfg, checkpoint_every_s=args.checkpoint_every)
-    if args.obs != "polar":  # Cartesian variants: square images, maybe a third channel
-        c = 3 if args.obs == "cart_channel" else 2
-        n = cfg.env.state.cart_size
-        cfg = replace(
-            cfg, agent=replace(agent, network=replace(agent.network, obs_shape=(c, n, n)))
-        )
-    return cfg
+    return with_network_input(cfg)  # the observation chosen here (--obs) sets the input
 
 
 def run(args) -> int:
