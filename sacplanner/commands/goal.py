@@ -1,8 +1,8 @@
 """``sacplanner goal r1 X Y [YAW]``: send a navigation goal (map frame) to one robot.
 
-The goal goes to the waypoint service like a robot agent's own; the edge acts on it only
-while the robot is connected (holds its liveliness token). goal_id is the time in ms, so a
-later goal always counts as new.
+The goal goes to the edge (its pipeline workers, or the waypoint service) like a robot
+agent's own; the edge acts on it only while the robot is connected (holds its liveliness
+token). goal_id is the time in ms, so a later goal always counts as new.
 """
 
 from __future__ import annotations
@@ -43,7 +43,8 @@ def make_goal(robot_id: str, x: float, y: float, yaw: float = 0.0) -> Goal:
 
 
 def send_goal(session: zenoh.Session, goal: Goal, timeout_s: float) -> bool:
-    """Publish `goal` once a waypoint service subscribes to it; False if none did in time."""
+    """Publish `goal` once the edge (a worker or the waypoint service) subscribes to it;
+    False if none did in time."""
     # Reliable and blocking: unlike a tick's data, a dropped goal is not replaced by the next.
     publisher = session.declare_publisher(
         keys.robot_key(goal.robot_id, Topic.GOAL, prefix=_prefix()),
@@ -75,7 +76,8 @@ def run(args) -> int:
     if not sent:
         key = keys.robot_key(goal.robot_id, Topic.GOAL, prefix=_prefix())
         print(
-            f"sacplanner goal: nobody subscribes to {key} (is the waypoint service running?)",
+            f"sacplanner goal: nobody subscribes to {key} (is the edge running: "
+            "`sacplanner serve`?)",
             file=sys.stderr,
         )
         return 1
