@@ -16,7 +16,6 @@ from sacplanner.commands.barn import outcome, parse_worlds
 from services.inference.planners.base import LocalPlanner, PlannerInput, PlannerOutput
 from sim.runner import ClosedLoop
 from sim.scenarios.barn import (
-    DEFAULT_CYLINDERS,
     BarnFileMissing,
     BarnWorld,
     BarnWorlds,
@@ -27,8 +26,8 @@ from sim.scenarios.barn import (
 
 @pytest.fixture(scope="module")
 def barn() -> BarnWorlds:
-    if not DEFAULT_CYLINDERS.is_file():
-        pytest.skip(f"BARN cylinders file not found: {DEFAULT_CYLINDERS}")
+    # The worlds come with the project's shared/ folder beside the repository (CI has it):
+    # without them these tests fail, naming the file, rather than pass by skipping.
     return BarnWorlds()
 
 

@@ -168,11 +168,11 @@ def run(args) -> int:
                 "run": i,
                 "seed": seed,
                 "outcome": what,
-                "time_s": result.time,
-                "t_opt_s": t_opt,
-                "score": barn_score(what == "success", result.time, t_opt),
-                "distance_m": result.distance,
-                "shield_s": result.shield_ticks * CONTROL_PERIOD_S,
+                "time_s": round(result.time, 2),
+                "t_opt_s": round(t_opt, 3),
+                "score": round(barn_score(what == "success", result.time, t_opt), 4),
+                "distance_m": round(result.distance, 3),
+                "shield_s": round(result.shield_ticks * CONTROL_PERIOD_S, 2),
                 "recoveries": recoveries(result),
             }
         )
@@ -201,13 +201,29 @@ def run(args) -> int:
             "machine": machine(),  # its load average: the runs share the CPU with what else ran
             "wall_s": round(time.monotonic() - started, 1),
         }
-        args.json.write_text(json.dumps(report, indent=2) + "\n")
+        args.json.write_text(report_json(report))
     if args.figures:
         _figures(args.figures, barn, rows, results)
         print(f"figures in {args.figures}")
     if args.maps:
         print(f"map_server maps in {args.maps} (barn_world_N.yaml)")
     return 0
+
+
+def report_json(report: dict) -> str:
+    """The report as JSON, a line per run and the settings (a list of up to 250 worlds) on
+    one line: readable, and not ten thousand lines for a full benchmark."""
+    parts = []
+    for key, value in report.items():
+        if key == "runs":
+            rows = ",\n".join(f"    {json.dumps(run)}" for run in value)
+            text = f"[\n{rows}\n  ]" if value else "[]"
+        elif key == "settings":
+            text = json.dumps(value)
+        else:
+            text = json.dumps(value, indent=2).replace("\n", "\n  ")
+        parts.append(f"  {json.dumps(key)}: {text}")
+    return "{\n" + ",\n".join(parts) + "\n}\n"
 
 
 def hardest(rows: list[dict], k: int) -> list[dict]:
