@@ -43,6 +43,16 @@ class OccupancyGrid:
     def height_m(self) -> float:
         return self.data.shape[0] * self.resolution
 
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        """(x_min, x_max, y_min, y_max) of the grid in the world, m (matplotlib's extent)."""
+        return (
+            self.origin_x,
+            self.origin_x + self.width_m,
+            self.origin_y,
+            self.origin_y + self.height_m,
+        )
+
     def occupied(self) -> np.ndarray:
         return self.data >= OCCUPIED_THRESHOLD
 

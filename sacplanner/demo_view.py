@@ -100,12 +100,7 @@ def plot_fleet(map_yaml: Path, robots: dict, png: Path, title: str) -> None:
 
     grid = load_map(map_yaml)
     fig, ax = plt.subplots(figsize=(8, 5))
-    extent = (
-        grid.origin_x,
-        grid.origin_x + grid.width_m,
-        grid.origin_y,
-        grid.origin_y + grid.height_m,
-    )
+    extent = grid.extent
     ax.imshow(grid.occupied(), origin="lower", extent=extent, cmap="Greys", vmin=0, vmax=1.6)
     for i, (rid, r) in enumerate(sorted(robots.items())):
         tr = np.array([p[1:3] for p in r["trajectory"]]) if r["trajectory"] else np.zeros((0, 2))

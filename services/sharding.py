@@ -56,6 +56,9 @@ class Membership:
         self._on_change = on_change
         self._lock = threading.Lock()
         self._workers: frozenset[str] = frozenset({me})
+        # robot id -> owned here, for the current workers: asked for every odometry, scan
+        # and tick, so the hashes are computed once per robot and membership change.
+        self._owns: dict[str, bool] = {}
 
     @property
     def workers(self) -> frozenset[str]:
@@ -64,7 +67,17 @@ class Membership:
 
     def owns(self, robot_id: str) -> bool:
         """Is this worker among the robot's `replicas` owners?"""
-        return self.me in owners(robot_id, self.workers, self.replicas)
+        with self._lock:
+            owned = self._owns.get(robot_id)
+            if owned is None:
+                owned = self.me in owners(robot_id, self._workers, self.replicas)
+                self._owns[robot_id] = owned
+            return owned
+
+    def forget(self, robot_id: str) -> None:
+        """Drop what is remembered of a robot that left."""
+        with self._lock:
+            self._owns.pop(robot_id, None)
 
     def join(self, worker: str) -> None:
         self._update(lambda workers: workers | {worker})
@@ -93,6 +106,8 @@ class Membership:
             before = self._workers
             self._workers = change(before)
             after = self._workers
+            if after != before:
+                self._owns.clear()
         if after != before:
             log.info("workers now: %s", ", ".join(sorted(after)))
             if self._on_change is not None:

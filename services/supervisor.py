@@ -72,14 +72,15 @@ def serve_workers(
     if not 1 <= replicas <= workers:
         raise ValueError(f"replicas-per-robot must be in 1..{workers}, got {replicas}")
     stop = stop or threading.Event()
-    _preflight(settings)
     if workers == 1:
         # One worker needs no router in front of it: it serves on the edge's own endpoint,
         # in this process (a crash ends `serve`; the deployment's restart policy restarts it).
+        # It loads its map and policy before it opens a session: bad settings fail first.
         run_worker(
             settings.model_copy(update={"instance": f"{settings.instance}-w0"}), 1, stop, ready
         )
         return
+    _preflight(settings)  # the workers load in processes of their own: check here first
     context = multiprocessing.get_context("spawn")  # no forked Zenoh or torch threads
     with ExitStack() as stack:
         if settings.zenoh.mode != "client":

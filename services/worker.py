@@ -91,6 +91,7 @@ class PipelineWorker(ZenohService):
     def forget_robot(self, robot_id: str) -> None:
         self._drop_pipeline(robot_id)
         self.admission.release(robot_id)
+        self.membership.forget(robot_id)
         self.inference_stage.forget(robot_id)
         self._goals.pop(robot_id, None)
 

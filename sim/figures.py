@@ -20,12 +20,7 @@ REVERSE_COLOUR = "tab:blue"
 
 
 def _occupancy(ax, grid: OccupancyGrid, results: list[RunResult]) -> None:
-    extent = (
-        grid.origin_x,
-        grid.origin_x + grid.width_m,
-        grid.origin_y,
-        grid.origin_y + grid.height_m,
-    )
+    extent = grid.extent
     ax.imshow(
         grid.occupied(),
         origin="lower",

@@ -78,6 +78,28 @@ def fill_disc(
     )
 
 
+def fill_discs_overlapped(grid: OccupancyGrid, centres: np.ndarray, radius: float) -> None:
+    """Mark occupied every cell that a disc of ``radius`` at any of ``centres`` overlaps.
+
+    Conservative where ``fill_disc`` is not: a disc one and a half cells
+    across, drawn by cell centres, comes out as a plus sign that the LiDAR and the robot's
+    corners could slip into between two touching cylinders.
+    """
+    res = grid.resolution
+    reach = int(math.ceil(radius / res)) + 1
+    offsets = np.arange(-reach, reach + 1)
+    for cx, cy in np.asarray(centres, dtype=np.float64).reshape(-1, 2):
+        r0, c0 = (int(v) for v in grid.world_to_cell(cx, cy))
+        rows, cols = np.meshgrid(r0 + offsets, c0 + offsets, indexing="ij")
+        # The point of each cell nearest the centre, and whether it lies inside the disc.
+        x_lo, y_lo = grid.origin_x + cols * res, grid.origin_y + rows * res
+        dx = np.clip(cx, x_lo, x_lo + res) - cx
+        dy = np.clip(cy, y_lo, y_lo + res) - cy
+        inside = np.hypot(dx, dy) < radius - 1e-9  # a cell the disc only touches stays free
+        hit = inside & grid.in_bounds(rows, cols)
+        grid.data[rows[hit], cols[hit]] = OCCUPIED
+
+
 def border_walls(grid: OccupancyGrid, thickness: float = 0.1) -> None:
     n = max(1, int(round(thickness / grid.resolution)))
     grid.data[:n, :] = OCCUPIED

@@ -42,19 +42,9 @@ ZENOH_DIR = ROOT / "deploy" / "zenoh"
 ROUTER_SECURE = ZENOH_DIR / "router-secure.json5"
 MAKE_CREDENTIALS = ZENOH_DIR / "make-credentials.sh"
 SHIPPED_ROBOTS = ("r1", "r2", "r3")
-PASSWORDS = {
-    user: f"test-{user}-pw"
-    for user in (
-        *SHIPPED_ROBOTS,
-        "costmap",
-        "waypoint",
-        "inference",
-        "worker",
-        "ops",
-        "router",
-        "sim",
-    )
-}
+# The users make-credentials.sh issues besides the robots: services, operators, mesh, sim.
+OTHER_USERS = ("costmap", "waypoint", "inference", "worker", "ops", "router", "sim")
+PASSWORDS = {user: f"test-{user}-pw" for user in (*SHIPPED_ROBOTS, *OTHER_USERS)}
 WAIT_S = 5.0  # an allowed message arrives well within this
 NOT_RECEIVED_S = 1.5  # a denied one has not arrived after this
 PUT_PERIOD_S = 0.1
@@ -375,17 +365,7 @@ def test_generated_credentials_work_and_survive_adding_a_robot(tmp_path):
     result = make_credentials(tmp_path, "-d", str(tmp_path / "credentials.txt"), "2")
     assert result.returncode == 0, result.stderr
     first = read_credentials(tmp_path / "credentials.txt")
-    assert set(first) == {
-        "r1",
-        "r2",
-        "costmap",
-        "waypoint",
-        "inference",
-        "worker",
-        "ops",
-        "router",
-        "sim",
-    }
+    assert set(first) == {"r1", "r2", *OTHER_USERS}
     assert len(set(first.values())) == len(first), "one random password each"
     assert all(len(pw) >= 24 for pw in first.values())
     assert os.stat(tmp_path / "credentials.txt").st_mode & 0o077 == 0

@@ -144,8 +144,7 @@ class PolarNavEnv(gym.Env):
         self.trajectory.append(
             (self.robot.x, self.robot.y, self.robot.yaw, self.robot.v, self.robot.w)
         )
-        self._place_robot()
-        obs_frame, state = self._observe()
+        obs_frame, state = self._observe()  # sim_core.step left the robot placed where it is
         stacked = self._frames.stack(AGENT_ID, self.steps, obs_frame)
         d_new, b_new = self._goal_polar()
         reached = (not collided) and d_new <= p.reward.goal_tolerance

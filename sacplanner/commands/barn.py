@@ -259,12 +259,7 @@ def _plot_panels(panels, title: str, path: Path) -> None:
     lc = None
     for ax, (world, result, row) in zip(axes[0], panels, strict=True):
         grid = world.grid()
-        extent = (
-            grid.origin_x,
-            grid.origin_x + grid.width_m,
-            grid.origin_y,
-            grid.origin_y + grid.height_m,
-        )
+        extent = grid.extent
         ax.imshow(grid.occupied(), origin="lower", extent=extent, cmap="Greys", vmin=0, vmax=1.4)
         xy = np.array([(k.x, k.y) for k in result.ticks])
         v = np.array([k.v for k in result.ticks])

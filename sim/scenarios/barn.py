@@ -24,10 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from common.grid import OCCUPIED, OccupancyGrid, empty_grid, save_map
+from common.grid import OccupancyGrid, empty_grid, save_map
 from common.gridpath import path_length
 from services.waypoint.global_planner import GlobalPlanner, GlobalPlannerParams
 from sim.scenarios.unix_maze import Pose, Scenario
+from sim.shapes import fill_discs_overlapped
 from sim.world import World
 
 # shared/ lies beside the repository's root, not in it.
@@ -60,7 +61,7 @@ class BarnWorld:
         x1 = math.ceil((max(xs) + pad) / resolution) * resolution
         y1 = math.ceil((max(ys) + pad) / resolution) * resolution
         grid = empty_grid(x1 - x0, y1 - y0, resolution, origin=(x0, y0))
-        stamp_discs(grid, self.cylinders, self.radius)
+        fill_discs_overlapped(grid, self.cylinders, self.radius)
         return grid
 
     def scenario(self, resolution: float = RESOLUTION) -> Scenario:
@@ -79,28 +80,6 @@ class BarnWorld:
     def save_map(self, directory: str | Path, resolution: float = RESOLUTION) -> Path:
         """Write map_server files ``barn_world_N.yaml`` + ``.pgm``; returns the YAML path."""
         return save_map(self.grid(resolution), Path(directory) / f"barn_world_{self.index}.yaml")
-
-
-def stamp_discs(grid: OccupancyGrid, centres: np.ndarray, radius: float) -> None:
-    """Mark occupied every cell that a disc of ``radius`` at any of ``centres`` overlaps.
-
-    Conservative where ``sim.shapes.fill_disc`` is not: a disc one and a half cells
-    across, drawn by cell centres, comes out as a plus sign that the LiDAR and the robot's
-    corners could slip into between two touching cylinders.
-    """
-    res = grid.resolution
-    reach = int(math.ceil(radius / res)) + 1
-    offsets = np.arange(-reach, reach + 1)
-    for cx, cy in np.asarray(centres, dtype=np.float64).reshape(-1, 2):
-        r0, c0 = (int(v) for v in grid.world_to_cell(cx, cy))
-        rows, cols = np.meshgrid(r0 + offsets, c0 + offsets, indexing="ij")
-        # The point of each cell nearest the centre, and whether it lies inside the disc.
-        x_lo, y_lo = grid.origin_x + cols * res, grid.origin_y + rows * res
-        dx = np.clip(cx, x_lo, x_lo + res) - cx
-        dy = np.clip(cy, y_lo, y_lo + res) - cy
-        inside = np.hypot(dx, dy) < radius - 1e-9  # a cell the disc only touches stays free
-        hit = inside & grid.in_bounds(rows, cols)
-        grid.data[rows[hit], cols[hit]] = OCCUPIED
 
 
 def _static_world(grid: OccupancyGrid) -> World:
