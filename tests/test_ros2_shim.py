@@ -286,7 +286,12 @@ def test_edge_outage_gives_zero_twists_at_the_control_rate_then_the_robot_moves_
         assert zeros and zeros[0] <= zero_by
         # ... and goes on commanding zero at the control rate: the base never goes unfed.
         after = [(t, v, w) for t, v, w in twists if t >= zeros[0]]
-        assert all(v == 0.0 and w == 0.0 for _, v, w in after)
+        moving = [(round(t - t_down, 3), v, w) for t, v, w in after if v != 0.0 or w != 0.0]
+        states = [(round(t - t_down, 3), s) for t, s in rig.ros.states_between(t_asked, t_restart)]
+        assert not moving, (
+            f"twists after the first zero (s after the edge went): {moving}; "
+            f"first zero at {zeros[0] - t_down:.3f} s; states {states}"
+        )
         gaps = np.diff([t for t, _, _ in after])
         assert len(after) >= 0.7 * (t_restart - zeros[0]) / CONTROL_PERIOD
         # At the control rate, never silent: a busy CI box may delay one tick, not go quiet.
