@@ -32,6 +32,8 @@ class Topic(StrEnum):
     WAYPOINT = "waypoint"
     PLANNER = "planner"  # the robot's planner choice
     REFUSAL = "refusal"  # the edge's answer to a scan it will not plan for (past capacity)
+    CANCEL = "cancel"  # cancel a goal (robot or operator -> edge)
+    GOAL_RESULT = "goal_result"  # the edge's verdict on a goal (edge -> robot)
 
 
 _TOPICS = frozenset(topic.value for topic in Topic)

@@ -45,6 +45,28 @@ StatusState = Literal[
 ]
 STATUS_STATES: tuple[str, ...] = get_args(StatusState)
 
+# How a goal ends: "active" until the edge decides it was reached, aborted or cancelled.
+GoalOutcome = Literal["active", "reached", "aborted", "cancelled"]
+GOAL_OUTCOMES: tuple[str, ...] = get_args(GoalOutcome)
+# The recovery behaviours, in the order the edge tries them on a stuck robot. The first
+# three are motions the robot agent runs itself, shield-checked (robot_agent.recovery); the
+# last two happen at the edge (the costmap's obstacle layer cleared and a new plan; the SP
+# planner instead of SAC for a short stretch).
+RECOVERY_BEHAVIOURS: tuple[str, ...] = (
+    "back_off",
+    "turn_to_free",
+    "wait",
+    "clear_and_replan",
+    "sp_handoff",
+)
+# The robot-side ones: while the edge runs one, each tick's command is a zero command whose
+# `planner` is RECOVERY_PLANNER_PREFIX + name, and the robot drives the motion instead.
+ROBOT_RECOVERIES: tuple[str, ...] = RECOVERY_BEHAVIOURS[:3]
+RECOVERY_PLANNER_PREFIX = "recovery:"
+# The shield's verdict on the commands a robot applied during one tick.
+ShieldVerdict = Literal["clear", "shield_slow", "shield_stop"]
+MAX_REASON_CHARS = 256
+
 
 def ndarray_type(
     dtype: type | str, shape: tuple[int | None, ...], max_len: int, *, finite: bool = False
@@ -222,6 +244,11 @@ class Odometry(Sequenced):
     yaw: Yaw
     v: float = Field(description="linear velocity, m/s")
     w: float = Field(description="angular velocity, rad/s")
+    shield: ShieldVerdict = Field(
+        default="clear",
+        description="the robot's shield on the commands applied since the previous tick: "
+        "the worst of its verdicts (the edge counts a refused command as no progress)",
+    )
 
 
 class Goal(Stamped):
@@ -232,6 +259,26 @@ class Goal(Stamped):
     y: float
     yaw: Yaw = 0.0
     goal_id: Seq
+
+
+class GoalCancel(Stamped):
+    """Cancel the goal `goal_id`: the robot stops and the goal ends as cancelled."""
+
+    goal_id: Seq
+
+
+class GoalResult(Stamped):
+    """The edge's verdict on a robot's goal, sent on each change (a recovery starts or ends,
+    the goal ends) and again now and then while the goal lasts; `stamp` echoes the scan of
+    the tick it was decided at (robot clock), so the robot can judge its age."""
+
+    goal_id: Seq
+    outcome: GoalOutcome
+    reason: str = Field(
+        default="", max_length=MAX_REASON_CHARS, description="why aborted or cancelled"
+    )
+    recoveries: int = Field(default=0, ge=0, description="recoveries run for this goal")
+    recovery: Name | None = Field(default=None, description="the recovery running now")
 
 
 class Costmap(Header):
@@ -263,6 +310,11 @@ class Waypoint(Header):
     goal_id: Seq
     goal_reached: bool
     plan_ok: bool
+    recovery: Name | None = Field(
+        default=None,
+        description="the recovery running for this robot: the local planner answers a "
+        "robot-side one with its zero command, and plans `sp_handoff` with the SP planner",
+    )
 
 
 class VelocityCommand(Header):
@@ -290,3 +342,12 @@ class Status(Stamped):
     command_age: NonNegative | None = Field(default=None, description="seconds")
     distance_to_goal: NonNegative | None = Field(default=None, description="metres")
     detail: str = Field(default="", max_length=1024)
+    goal_id: Seq | None = Field(default=None, description="the robot's current goal")
+    goal_outcome: GoalOutcome | None = Field(
+        default=None, description="the edge's verdict on it (None: none heard yet)"
+    )
+    goal_reason: str = Field(
+        default="", max_length=MAX_REASON_CHARS, description="why aborted or cancelled"
+    )
+    recoveries: int = Field(default=0, ge=0, description="recoveries run for the current goal")
+    recovery: Name | None = Field(default=None, description="the recovery running now")

@@ -117,14 +117,16 @@ rule() { # id flows-csv messages-csv key...
   printf '      { id: "%s", permission: "allow", flows: %s, messages: %s,\n        key_exprs: %s },\n' \
     "$id" "$(json_list ${flows//,/ })" "$(json_list ${messages//,/ })" "$(json_list "$@")"
 }
-robot_topics() { local r="$1"; echo "sacp/robot/$r/scan sacp/robot/$r/odom sacp/robot/$r/status sacp/robot/$r/goal sacp/robot/$r/planner"; }
+robot_topics() { local r="$1"; echo "sacp/robot/$r/scan sacp/robot/$r/odom sacp/robot/$r/status sacp/robot/$r/goal sacp/robot/$r/planner sacp/robot/$r/cancel"; }
 robot_rules() { # rule-prefix robot-key-chunk
   local p="$1" r="$2"
   # shellcheck disable=SC2046
   rule "$p-publish" ingress put $(robot_topics "$r")
   rule "$p-token" ingress liveliness_token "sacp/alive/robot/$r"
-  rule "$p-command-subscribe" ingress declare_subscriber "sacp/robot/$r/cmd_vel" "sacp/robot/$r/refusal"
-  rule "$p-command-receive" egress put "sacp/robot/$r/cmd_vel" "sacp/robot/$r/refusal"
+  rule "$p-command-subscribe" ingress declare_subscriber "sacp/robot/$r/cmd_vel" "sacp/robot/$r/refusal" \
+    "sacp/robot/$r/goal_result" "sacp/robot/$r/cancel"
+  rule "$p-command-receive" egress put "sacp/robot/$r/cmd_vel" "sacp/robot/$r/refusal" \
+    "sacp/robot/$r/goal_result" "sacp/robot/$r/cancel"
 }
 service_rules() { # name "subscribed topics" "published topics"
   local s="$1" sub=() pub=() t
@@ -171,17 +173,17 @@ EOF
 EOF
   rule robots-see-subscribers egress declare_subscriber \
     "sacp/robot/*/scan" "sacp/robot/*/odom" "sacp/robot/*/status" "sacp/robot/*/goal" \
-    "sacp/robot/*/planner"
+    "sacp/robot/*/planner" "sacp/robot/*/cancel"
   rule robots-watch-services ingress declare_liveliness_subscriber,liveliness_query \
     "sacp/alive/service/**"
   rule robots-see-services egress liveliness_token "sacp/alive/service/**"
   echo '      // Services: subscribe to what their stage reads, publish what it writes.'
   service_rules costmap "scan odom" costmap
-  service_rules waypoint "goal costmap" waypoint
+  service_rules waypoint "goal cancel costmap odom" "waypoint goal_result"
   service_rules inference "costmap waypoint planner" cmd_vel
   echo '      // Pipeline workers: the three stages of a robot in one process; they share the'
   echo '      // robots by watching the liveliness tokens of the workers.'
-  service_rules worker "scan odom goal planner" "cmd_vel refusal"
+  service_rules worker "scan odom goal cancel planner" "cmd_vel refusal goal_result"
   rule worker-watch-workers ingress declare_liveliness_subscriber,liveliness_query \
     "sacp/alive/service/worker/*"
   rule worker-see-workers egress liveliness_token "sacp/alive/service/worker/*"
@@ -195,11 +197,11 @@ EOF
   echo '      // Health checkers (the services'"'"' own Docker healthchecks, ops): ask every service.'
   rule health-ask ingress query "sacp/service/*/*/health"
   rule health-replies egress reply "sacp/service/*/*/health"
-  echo '      // ops: watch every robot topic and liveliness token, send goals.'
+  echo '      // ops: watch every robot topic and liveliness token, send and cancel goals.'
   rule ops-subscribe ingress declare_subscriber "sacp/robot/**"
   rule ops-receive egress put "sacp/robot/**"
-  rule ops-goal ingress put "sacp/robot/*/goal"
-  rule ops-see-goal-subscribers egress declare_subscriber "sacp/robot/*/goal"
+  rule ops-goal ingress put "sacp/robot/*/goal" "sacp/robot/*/cancel"
+  rule ops-see-goal-subscribers egress declare_subscriber "sacp/robot/*/goal" "sacp/robot/*/cancel"
   rule ops-watch ingress declare_liveliness_subscriber,liveliness_query "sacp/alive/**"
   rule ops-see-tokens egress liveliness_token "sacp/alive/**"
   echo '      // router: another router of the mesh relays everything of the deployment.'
