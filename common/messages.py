@@ -351,3 +351,13 @@ class Status(Stamped):
     )
     recoveries: int = Field(default=0, ge=0, description="recoveries run for the current goal")
     recovery: Name | None = Field(default=None, description="the recovery running now")
+    round_trip: NonNegative | None = Field(
+        default=None, description="seconds from scan to command, of the latest command"
+    )
+    round_trip_p99: NonNegative | None = Field(
+        default=None, description="seconds, 99th percentile over the latest 100 commands"
+    )
+    shield_interventions: int = Field(
+        default=0, ge=0, description="times the shield began to slow or stop the robot"
+    )
+    watchdog_stops: int = Field(default=0, ge=0, description="times the watchdog stopped the robot")
