@@ -26,6 +26,7 @@ COMMAND_MODULES = (
     "health",
     "agent",
     "demo",
+    "link",
 )
 
 
