@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml requirements-ros2.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[dev,ros2]' -r requirements-ros2.txt
+	$(BIN)/python -m pip install -q -e '.[sim,edge,train,dev,ros2]' -r requirements-ros2.txt
 	touch $(STAMP)
 
 venv: $(STAMP)

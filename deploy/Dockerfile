@@ -22,7 +22,7 @@ ENV PATH=/opt/venv/bin:$PATH
 ARG TORCH_VERSION=2.13.0
 RUN pip install "torch==${TORCH_VERSION}" --index-url https://download.pytorch.org/whl/cpu
 COPY . /src
-RUN pip install /src \
+RUN pip install "/src[sim,edge,train]" \
     && python -c "import torch; assert not torch.version.cuda, torch.version.cuda" \
     && sacplanner --help >/dev/null
 

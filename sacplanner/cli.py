@@ -12,6 +12,8 @@ import importlib
 import logging
 import sys
 
+from sacplanner.extras import install_hint, missing_extra
+
 COMMAND_MODULES = (
     "render",
     "train",
@@ -28,27 +30,70 @@ COMMAND_MODULES = (
     "demo",
     "link",
 )
+# A module whose command has another name (for the stand-in of a missing extra).
+COMMAND_NAMES = {"evaluate": "eval"}
+
+
+class _CommandUnavailable(Exception):
+    """A command module that cannot be imported or registered for want of an extra."""
+
+    def __init__(self, module: str, exc: ModuleNotFoundError) -> None:
+        super().__init__(module)
+        self.module, self.exc = module, exc
 
 
 def build_parser() -> argparse.ArgumentParser:
+    # A command that fails to register for want of an extra (the thin agent install) may
+    # have added half its parser: build again with a stand-in for it instead.
+    unavailable: dict[str, ModuleNotFoundError] = {}
+    while True:
+        try:
+            return _build_parser(unavailable)
+        except _CommandUnavailable as missing:
+            unavailable[missing.module] = missing.exc
+
+
+def _build_parser(unavailable: dict[str, ModuleNotFoundError]) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="sacplanner", description="SACPlanner Edge: cloud-offloaded local planning."
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMAND_MODULES:
+        if name in unavailable:
+            _register_missing(sub, COMMAND_NAMES.get(name, name), unavailable[name])
+            continue
         try:
             module = importlib.import_module(f"sacplanner.commands.{name}")
-        except ModuleNotFoundError as exc:  # a command whose module is not there yet
+            module.register(sub)
+        except ModuleNotFoundError as exc:
+            if missing_extra(exc) is not None:
+                raise _CommandUnavailable(name, exc) from exc
             if exc.name != f"sacplanner.commands.{name}":
                 raise
-            continue
-        module.register(sub)
+            continue  # a command whose module is not there yet
     return parser
 
 
+def _register_missing(sub: argparse._SubParsersAction, command: str, exc: ModuleNotFoundError):
+    """A stand-in for a command whose extra is not installed: any arguments, exit 2, the hint."""
+    hint = install_hint(f"`sacplanner {command}`", exc)
+    parser = sub.add_parser(
+        command, help=f"(needs the `{missing_extra(exc)}` extra)", add_help=False
+    )
+
+    def refuse(_args: argparse.Namespace) -> int:
+        print(f"error: {hint}", file=sys.stderr)
+        return 2
+
+    parser.set_defaults(func=refuse, takes_any_arguments=True)
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, unknown = parser.parse_known_args(argv)
+    if unknown and not getattr(args, "takes_any_arguments", False):
+        parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",

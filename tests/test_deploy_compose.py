@@ -564,13 +564,15 @@ def test_the_image_is_python_311_slim_with_cpu_torch_at_the_project_pin():
     froms = [a for i, a in instructions if i == "FROM"]
     assert {interpolate(f.split()[0], args) for f in froms} == {"python:3.11-slim"}
     dependencies = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
-    (torch_pin,) = [d for d in dependencies["dependencies"] if d.startswith("torch==")]
+    (torch_pin,) = [
+        d for d in dependencies["optional-dependencies"]["edge"] if d.startswith("torch==")
+    ]
     runs = [interpolate(a, args) for i, a in instructions if i == "RUN"]
     torch_install = [r for r in runs if "pip install" in r and "torch==" in r]
     assert torch_install, runs
     assert f'"{torch_pin}"' in torch_install[0] or torch_pin in torch_install[0].split()
     assert "--index-url https://download.pytorch.org/whl/cpu" in torch_install[0]
-    assert any("pip install /src" in r for r in runs), "the project itself"
+    assert any('pip install "/src[sim,edge,train]"' in r for r in runs), "the project, whole"
 
 
 def test_the_image_ships_the_models_and_runs_as_a_non_root_user():

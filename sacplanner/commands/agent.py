@@ -18,13 +18,23 @@ import time
 from collections.abc import Callable
 from contextlib import ExitStack
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from common import keys
 from common.config import AgentZenohSettings
-from common.grid import save_map
 from robot_agent.agent import PLANNERS, AgentSettings, RobotAgent
-from sim.driver import SCENARIOS, SimRobot, SimWorld
+from sacplanner.extras import install_hint, missing_extra
+
+if TYPE_CHECKING:
+    from sim.driver import SimRobot, SimWorld
+
+# The simulator is the `sim` extra: a robot's thin install runs --driver ros2 without it.
+try:
+    from sim import driver as sim_driver
+except ModuleNotFoundError as err:
+    if missing_extra(err) is None:
+        raise
+    sim_driver, SIM_MISSING = None, install_hint("--driver sim", err)
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +58,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="robot id (repeat for several simulated robots; default $SACP_ROBOT_ID or r1)",
     )
     parser.add_argument("--driver", choices=["sim", "ros2"], default="sim")
-    parser.add_argument("--scenario", choices=SCENARIOS, default="c1", help="sim world")
+    parser.add_argument(
+        "--scenario",
+        choices=sim_driver.SCENARIOS if sim_driver else None,
+        default="c1",
+        help="sim world",
+    )
     parser.add_argument(
         "--connect",
         action="append",
@@ -134,7 +149,10 @@ def _run_ros2(robot_ids: list[str], settings: AgentSettings, duration: float | N
 
 
 def _run_sim(robot_ids: list[str], settings: AgentSettings, args: argparse.Namespace) -> int:
-    world = SimWorld.from_scenario(
+    if sim_driver is None:
+        print(f"error: {SIM_MISSING}", file=sys.stderr)
+        return 2
+    world = sim_driver.SimWorld.from_scenario(
         args.scenario,
         robot_ids=robot_ids,
         limits=settings.robot.limits,
@@ -172,6 +190,8 @@ def _write_trajectories(path: Path, scenario: str, world: SimWorld, summaries: l
             "goal": None if robot.goal() is None else [robot.goal().x, robot.goal().y],
             "trajectory": [[p.t, p.x, p.y, p.yaw, p.v, p.w, p.state] for p in robot.trajectory()],
         }
+    from common.grid import save_map  # OpenCV: the `sim` extra, installed with the simulator
+
     path.parent.mkdir(parents=True, exist_ok=True)
     world_map = save_map(world.world.grid, path.with_suffix(".map.yaml"))
     path.write_text(json.dumps({"scenario": scenario, "map": world_map.name, "robots": robots}))
