@@ -315,6 +315,9 @@ class Waypoint(Header):
         description="the recovery running for this robot: the local planner answers a "
         "robot-side one with its zero command, and plans `sp_handoff` with the SP planner",
     )
+    goal_outcome: GoalOutcome = Field(
+        default="active", description="the edge's verdict on the goal: an ended one is not planned"
+    )
 
 
 class VelocityCommand(Header):

@@ -4,9 +4,11 @@ Each robot drives with the planner it chose (the stage's default until it choose
 of pairs is grouped by planner and each planner's ``plan_batch`` runs once, so the SAC policy
 does one forward pass for every robot that uses it.
 
-A robot whose goal is reached, or whose global plan failed, gets a zero command without
-consulting any planner; its ``planner`` field says why (``STOP_GOAL_REACHED``,
-``STOP_NO_PLAN``) so the robot agent and operators can tell a stop from a planned halt.
+A robot whose goal is reached or ended, or whose global plan failed, gets a zero command
+without consulting any planner; its ``planner`` field says why (``STOP_GOAL_REACHED``,
+``STOP_NO_PLAN``, ``stop:aborted``, ``stop:cancelled``) so the robot agent and operators can
+tell a stop from a planned halt. A robot running a robot-side recovery gets the zero command
+``recovery:<name>`` (the robot drives the motion), one on ``sp_handoff`` is planned by SP.
 """
 
 from __future__ import annotations
@@ -16,7 +18,14 @@ import time
 from collections.abc import Callable, Sequence
 
 from common.costmap import CostmapGrid
-from common.messages import Costmap, TraceEntry, VelocityCommand, Waypoint
+from common.messages import (
+    RECOVERY_PLANNER_PREFIX,
+    ROBOT_RECOVERIES,
+    Costmap,
+    TraceEntry,
+    VelocityCommand,
+    Waypoint,
+)
 from services.inference.planners.base import LocalPlanner, PlannerInput, PlannerOutput
 
 log = logging.getLogger(__name__)
@@ -24,6 +33,7 @@ log = logging.getLogger(__name__)
 STAGE_NAME = "inference"
 STOP_GOAL_REACHED = "stop:goal_reached"
 STOP_NO_PLAN = "stop:no_plan"
+SP_HANDOFF = ("sp_handoff", "sp")  # the recovery, and the planner it hands the robot to
 
 Pair = tuple[Costmap, Waypoint]
 
@@ -53,8 +63,12 @@ def planner_input(costmap: Costmap, waypoint: Waypoint) -> PlannerInput:
 
 def stop_reason(waypoint: Waypoint) -> str | None:
     """Why this tick gets a zero command instead of a planned one (None: plan it)."""
+    if waypoint.goal_outcome in ("aborted", "cancelled"):
+        return f"stop:{waypoint.goal_outcome}"
     if waypoint.goal_reached:
         return STOP_GOAL_REACHED
+    if waypoint.recovery in ROBOT_RECOVERIES:
+        return RECOVERY_PLANNER_PREFIX + waypoint.recovery
     if not waypoint.plan_ok:
         return STOP_NO_PLAN
     return None
@@ -85,6 +99,13 @@ class InferenceStage:
     def planner_of(self, robot_id: str) -> str:
         return self._choice.get(robot_id, self.default)
 
+    def planner_for(self, waypoint: Waypoint) -> str:
+        """The planner of this tick: the robot's, or SP while an sp_handoff recovery runs."""
+        recovery, handoff_planner = SP_HANDOFF
+        if waypoint.recovery == recovery and handoff_planner in self.planners:
+            return handoff_planner
+        return self.planner_of(waypoint.robot_id)
+
     def forget(self, robot_id: str) -> None:
         """Drop a robot's planner choice and history (robot gone); it gets the default if it
         returns."""
@@ -107,7 +128,7 @@ class InferenceStage:
         for i, (_, waypoint) in enumerate(pairs):
             reason = stop_reason(waypoint)
             if reason is None:
-                grouped.setdefault(self.planner_of(waypoint.robot_id), []).append(i)
+                grouped.setdefault(self.planner_for(waypoint), []).append(i)
             else:
                 outputs[i] = (reason, PlannerOutput(0.0, 0.0))
         for name, indices in grouped.items():

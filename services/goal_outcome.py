@@ -1,0 +1,277 @@
+"""Goal outcomes at the edge: each robot's goal followed until it is reached, aborted or
+cancelled, with recovery behaviours tried in order while the robot is stuck.
+
+The edge decides because it holds the plan and sees every tick; what a recovery moves is
+decided where the freshest data is (docs/protocol.md, "Goal outcomes"):
+
+- ``back_off``, ``turn_to_free``, ``wait``: motions of the robot itself, from its own
+  odometry trail and raw scan, each command through its shield (robot_agent.recovery).
+  While one runs, the tick's waypoint carries its name and the inference stage answers with
+  a zero command tagged ``recovery:<name>``, so the robot moves only while fresh commands
+  come.
+- ``clear_and_replan``: the robot's costmap is dropped (its obstacle layer rebuilt from the
+  next scan) and the global plan made again; ``sp_handoff``: a robot on the SAC planner is
+  planned by SP for a short stretch.
+
+A goal is aborted at once when its first plan fails because the goal lies in an obstacle
+or no path leads to it; when stuck with every recovery tried since its last progress (or
+``max_recoveries`` run in all), it is aborted ``stuck after K recoveries``. An ended goal
+stays ended: its ticks get a zero command, and re-sending its goal_id does not restart it.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from pydantic import BaseModel, Field, field_validator
+
+from common.messages import (
+    RECOVERY_BEHAVIOURS,
+    GoalOutcome,
+    GoalResult,
+    ShieldVerdict,
+    Waypoint,
+)
+from services.progress import ProgressChecker, ProgressParams
+
+log = logging.getLogger(__name__)
+
+# Why a goal's first plan ends it at once (global_planner.PlanStatus -> reason).
+IMMEDIATE_ABORTS = {
+    "goal_blocked": "goal in an obstacle",
+    "no_path": "no plan",
+    "goal_outside_map": "no plan: goal outside the map",
+    "start_outside_map": "no plan: robot outside the map",
+}
+EVENTS = ("stuck", "recoveries", "reached", "aborted", "cancelled")
+
+
+class RecoveryParams(BaseModel):
+    order: list[str] = Field(
+        default_factory=lambda: list(RECOVERY_BEHAVIOURS),
+        description="Recoveries tried on a stuck robot, in this order (sp_handoff only for SAC).",
+    )
+    back_off_s: float = Field(2.5, ge=0, description="Time given to back_off, s.")
+    turn_to_free_s: float = Field(3.0, ge=0, description="Time given to turn_to_free, s.")
+    wait_s: float = Field(2.0, ge=0, description="Time to wait for a moving obstacle, s.")
+    clear_and_replan_s: float = Field(
+        0.0, ge=0, description="Time given to clear_and_replan (0: one tick), s."
+    )
+    sp_handoff_s: float = Field(5.0, ge=0, description="Time the SP planner drives, s.")
+    max_recoveries: int = Field(10, ge=0, description="Recoveries per goal before aborting.")
+
+    @field_validator("order")
+    @classmethod
+    def _known(cls, order: list[str]) -> list[str]:
+        unknown = sorted(set(order) - set(RECOVERY_BEHAVIOURS))
+        if unknown:
+            raise ValueError(f"unknown recoveries {unknown}: choose from {RECOVERY_BEHAVIOURS}")
+        return order
+
+    def duration(self, name: str) -> float:
+        return getattr(self, f"{name}_s")
+
+
+class GoalParams(BaseModel):
+    progress: ProgressParams = Field(default_factory=ProgressParams)
+    recovery: RecoveryParams = Field(default_factory=RecoveryParams)
+    result_period_s: float = Field(
+        1.0, gt=0, description="GoalResult re-sent this often while nothing changes, s."
+    )
+
+
+@dataclass
+class _Followed:
+    """One robot's current goal."""
+
+    goal_id: int
+    checker: ProgressChecker
+    outcome: GoalOutcome = "active"
+    reason: str = ""
+    recoveries: int = 0
+    recovery: str | None = None
+    recovery_until: float = 0.0
+    next_index: int = 0  # into the recovery order; back to 0 after progress
+    progressed_at_recovery: int = 0
+    first_tick: bool = True
+    sent_at: float = -math.inf
+    changed: bool = True
+    history: list[str] = field(default_factory=list)  # recoveries started, in order
+
+
+class GoalSupervisor:
+    """Follows every robot's goal; `review` is called once per tick with the tick's waypoint."""
+
+    def __init__(
+        self,
+        params: GoalParams | None = None,
+        *,
+        clear_obstacles: Callable[[str], None] | None = None,
+        request_replan: Callable[[str], None] | None = None,
+        has_sp: bool = True,
+    ):
+        self.params = params or GoalParams()
+        self._clear = clear_obstacles
+        self._replan = request_replan
+        self._has_sp = has_sp
+        self._robots: dict[str, _Followed] = {}
+        self._cancelled: dict[str, int] = {}  # robot -> goal id cancelled before its first tick
+        self.counters: Counter[str] = Counter()
+
+    def cancel(self, robot_id: str, goal_id: int) -> bool:
+        """End `goal_id` of this robot as cancelled; False if it is not its active goal (a
+        goal not seen yet is cancelled on its first tick)."""
+        followed = self._robots.get(robot_id)
+        if followed is None or followed.goal_id != goal_id:
+            self._cancelled[robot_id] = goal_id
+            return False
+        if followed.outcome != "active":
+            return False
+        self._end(robot_id, followed, "cancelled", "cancelled on request")
+        return True
+
+    def forget(self, robot_id: str) -> None:
+        self._robots.pop(robot_id, None)
+        self._cancelled.pop(robot_id, None)
+
+    def history(self, robot_id: str) -> list[str]:
+        """The recoveries started for this robot's current goal, in order."""
+        followed = self._robots.get(robot_id)
+        return list(followed.history) if followed else []
+
+    def snapshot(self) -> dict[str, dict]:
+        """Per robot: its goal's id, outcome, reason, recoveries and the recovery running."""
+        return {
+            robot_id: {
+                "goal_id": f.goal_id,
+                "outcome": f.outcome,
+                "reason": f.reason,
+                "recoveries": f.recoveries,
+                "recovery": f.recovery,
+            }
+            for robot_id, f in sorted(self._robots.items())
+        }
+
+    def review(
+        self,
+        waypoint: Waypoint,
+        position: tuple[float, float],
+        shield: ShieldVerdict,
+        plan_status: str | None,
+        planner: str,
+    ) -> tuple[Waypoint, GoalResult | None]:
+        """The waypoint to plan this tick on (with the recovery running, or the goal's end)
+        and the GoalResult to send now (None: nothing new, and not due)."""
+        robot_id, t = waypoint.robot_id, waypoint.stamp
+        followed = self._robots.get(robot_id)
+        if followed is None or followed.goal_id != waypoint.goal_id:
+            followed = self._follow(robot_id, waypoint.goal_id, position, t)
+        if followed.outcome == "active":
+            self._advance(robot_id, followed, waypoint, position, t, shield, plan_status, planner)
+        update: dict = {"goal_outcome": followed.outcome}
+        if followed.outcome == "active" and followed.recovery is not None:
+            update["recovery"] = followed.recovery
+        return waypoint.model_copy(update=update), self._result(robot_id, followed, t)
+
+    # --- the state machine -------------------------------------------------------------------
+
+    def _follow(self, robot_id: str, goal_id: int, position, t: float) -> _Followed:
+        followed = _Followed(goal_id, ProgressChecker(self.params.progress))
+        followed.checker.reset(*position, t)
+        self._robots[robot_id] = followed
+        if self._cancelled.pop(robot_id, None) == goal_id:
+            self._end(robot_id, followed, "cancelled", "cancelled on request")
+        return followed
+
+    def _advance(
+        self, robot_id, followed: _Followed, waypoint, position, t, shield, plan_status, planner
+    ) -> None:
+        first, followed.first_tick = followed.first_tick, False
+        if waypoint.goal_reached:
+            self._end(robot_id, followed, "reached", "")
+            return
+        if first and not waypoint.plan_ok and plan_status in IMMEDIATE_ABORTS:
+            self._end(robot_id, followed, "aborted", IMMEDIATE_ABORTS[plan_status])
+            return
+        if followed.recovery is not None:
+            if t < followed.recovery_until:
+                return
+            log.info("robot %s: recovery %s ended", robot_id, followed.recovery)
+            followed.recovery = None
+            followed.changed = True
+            followed.checker.reset(*position, t, after_recovery=True)
+            followed.progressed_at_recovery = followed.checker.progressed
+        stuck = followed.checker.update(*position, t, shield)
+        if followed.checker.progressed > followed.progressed_at_recovery:
+            followed.next_index = 0  # it moved on since: the recoveries start over
+        if stuck:
+            self.counters["stuck"] += 1
+            self._recover(robot_id, followed, t, waypoint.plan_ok, plan_status, planner)
+
+    def _recover(self, robot_id, followed: _Followed, t, plan_ok, plan_status, planner) -> None:
+        rp = self.params.recovery
+        name = self._next_recovery(followed, planner)
+        if name is None or followed.recoveries >= rp.max_recoveries:
+            reason = f"stuck after {followed.recoveries} recoveries"
+            if not plan_ok:
+                reason += f", no plan ({plan_status})"
+            self._end(robot_id, followed, "aborted", reason)
+            return
+        followed.recovery = name
+        followed.recovery_until = t + rp.duration(name)
+        followed.recoveries += 1
+        followed.history.append(name)
+        followed.changed = True
+        self.counters["recoveries"] += 1
+        log.info(
+            "robot %s: stuck on goal %d; recovery %d: %s",
+            robot_id,
+            followed.goal_id,
+            followed.recoveries,
+            name,
+        )
+        if name == "clear_and_replan":
+            if self._clear is not None:
+                self._clear(robot_id)
+            if self._replan is not None:
+                self._replan(robot_id)
+
+    def _next_recovery(self, followed: _Followed, planner: str) -> str | None:
+        order = self.params.recovery.order
+        while followed.next_index < len(order):
+            name = order[followed.next_index]
+            followed.next_index += 1
+            if name != "sp_handoff" or (planner == "sac" and self._has_sp):
+                return name
+        return None
+
+    def _end(self, robot_id: str, followed: _Followed, outcome: GoalOutcome, reason: str) -> None:
+        followed.outcome, followed.reason = outcome, reason
+        followed.recovery = None
+        followed.changed = True
+        self.counters[outcome] += 1
+        log.info(
+            "robot %s: goal %d %s%s",
+            robot_id,
+            followed.goal_id,
+            outcome,
+            f" ({reason})" * bool(reason),
+        )
+
+    def _result(self, robot_id: str, followed: _Followed, t: float) -> GoalResult | None:
+        if not followed.changed and t - followed.sent_at < self.params.result_period_s:
+            return None
+        followed.changed, followed.sent_at = False, t
+        return GoalResult(
+            robot_id=robot_id,
+            stamp=t,
+            goal_id=followed.goal_id,
+            outcome=followed.outcome,
+            reason=followed.reason,
+            recoveries=followed.recoveries,
+            recovery=followed.recovery,
+        )

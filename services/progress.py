@@ -1,0 +1,89 @@
+"""Progress checking: has a robot with a goal moved, or is it stuck?
+
+Like Nav2's SimpleProgressChecker: the robot must get ``min_progress_m`` away from where it
+stood at the start of a window within ``progress_timeout_s``; each time it does, the window
+starts anew from where it is. Nav2's defaults (0.5 m in 10 s) suit this robot too: at its
+0.5 m/s top speed, even creeping past an obstacle at the shield's quarter speed covers
+1.25 m in 10 s.
+
+The robot's shield reports its verdict on the commands of each tick (Odometry.shield). A
+tick whose command it refused is not progress, whatever the odometry says (the robot
+stood, or crept on a command the planner did not ask for), and ``max_refused_ticks``
+refused ticks in a row are stuck at once: the planner keeps asking for a motion the robot
+will not make, and waiting out the full window would not change that.
+
+Time is the robot's own clock (the stamps of its odometry), so the checker works the same
+on a deployed robot and in the simulated closed loop.
+"""
+
+from __future__ import annotations
+
+import math
+
+from pydantic import BaseModel, Field
+
+from common.messages import ShieldVerdict
+
+
+class ProgressParams(BaseModel):
+    min_progress_m: float = Field(
+        0.5, gt=0, description="Distance to cover within the timeout, m (Nav2's default)."
+    )
+    progress_timeout_s: float = Field(
+        10.0, gt=0, description="Time allowed to cover it, s (Nav2's default)."
+    )
+    retry_timeout_s: float = Field(
+        5.0,
+        gt=0,
+        description="Time allowed after a recovery, s: enough for a planner to turn (2 s) and "
+        "cover min_progress_m at 0.25 m/s, shorter than a fresh window so a robot that no "
+        "recovery frees is aborted sooner.",
+    )
+    max_refused_ticks: int = Field(
+        10,
+        ge=1,
+        description="Ticks in a row with a command the shield refused that are stuck at once "
+        "(10 = 2 s at 5 Hz: longer than the shield's refusal of a pedestrian crossing close).",
+    )
+
+
+class ProgressChecker:
+    """One robot's progress since its window started."""
+
+    def __init__(self, params: ProgressParams | None = None):
+        self.params = params or ProgressParams()
+        self._anchor: tuple[float, float, float] | None = None  # x, y, t of the window's start
+        self._timeout_s = self.params.progress_timeout_s  # of the current window
+        self.refused_ticks = 0  # in a row
+        self.refused_total = 0
+        self.progressed = 0  # windows in which the robot covered min_progress_m
+
+    def reset(self, x: float, y: float, t: float, *, after_recovery: bool = False) -> None:
+        """Start a new window here and now (a new goal, progress, or a recovery just ended:
+        then the window is `retry_timeout_s` long)."""
+        self._anchor = (x, y, t)
+        self.refused_ticks = 0
+        p = self.params
+        self._timeout_s = p.retry_timeout_s if after_recovery else p.progress_timeout_s
+
+    def update(self, x: float, y: float, t: float, shield: ShieldVerdict = "clear") -> bool:
+        """Record one tick; True when the robot is stuck. A window that made progress starts
+        anew; a stuck robot stays stuck until `reset`."""
+        if self._anchor is None:
+            self.reset(x, y, t)
+        if shield == "shield_stop":
+            self.refused_ticks += 1
+            self.refused_total += 1
+        else:
+            self.refused_ticks = 0
+        x0, y0, t0 = self._anchor
+        if shield != "shield_stop" and math.hypot(x - x0, y - y0) >= self.params.min_progress_m:
+            self.reset(x, y, t)
+            self.progressed += 1
+            return False
+        return t - t0 >= self._timeout_s or self.refused_ticks >= self.params.max_refused_ticks
+
+    @property
+    def window_start(self) -> float | None:
+        """Robot time the current window started at (None before the first tick)."""
+        return None if self._anchor is None else self._anchor[2]
