@@ -45,11 +45,13 @@ from common.messages import (
     StatusState,
     VelocityCommand,
 )
+from common.metrics import ROUND_TRIP, MetricsSettings, add_source, observe_trace
 from common.robot import CONTROL_PERIOD_S, GOAL_TOLERANCE_M, RobotModel
 from common.stats import percentiles_ms
 from common.transport import is_connected, open_session_retrying
 from robot_agent.drivers.base import Driver, GoalPose, SensorFrame
 from robot_agent.shield import SafetyShield
+from robot_agent.telemetry import GoalTally, RecentRoundTrips, agent_readings
 from robot_agent.watchdog import DEFAULT_COMMAND_TIMEOUT, DEFAULT_MAX_COMMAND_AGE, LatencyWatchdog
 
 log = logging.getLogger(__name__)
@@ -140,6 +142,10 @@ class AgentSettings(SacpSettings):
     )
     shield: ShieldSettings = Field(default_factory=ShieldSettings)
     zenoh: AgentZenohSettings = Field(default_factory=AgentZenohSettings)
+    metrics: MetricsSettings = Field(
+        default_factory=MetricsSettings,
+        description="Prometheus endpoint of the agent process (SACP_METRICS__PORT; off).",
+    )
 
     @model_validator(mode="after")
     def _timeout_covers_a_period(self) -> AgentSettings:
@@ -163,6 +169,8 @@ class AgentMetrics:
     latencies: deque[float] = field(default_factory=lambda: deque(maxlen=LATENCY_SAMPLES))
     watchdog_durations: Counter[str] = field(default_factory=Counter)  # s in each state
     state_durations: Counter[str] = field(default_factory=Counter)  # s in each Status state
+    shield_interventions: Counter[str] = field(default_factory=Counter)  # shield_slow/_stop begun
+    watchdog_stops: Counter[str] = field(default_factory=Counter)  # stopped_* states entered
 
     @property
     def dropped_stale(self) -> int:
@@ -204,6 +212,11 @@ class RobotAgent:
             else None
         )
         self.state: StatusState = "idle"
+        self.watchdog_state = "idle"
+        self._shield_state = "clear"
+        self._recent = RecentRoundTrips()
+        self._goals_tally = GoalTally()
+        self._remove_metrics = lambda: None
         self._control_period = 1.0 / s.control_hz
         self._lock = threading.Lock()  # watchdog, shield, metrics, sent scans
         self._wake = threading.Event()
@@ -231,6 +244,7 @@ class RobotAgent:
                 open_session_retrying(s.zenoh, timeout_s=s.connect_timeout_s)
             )
             self._declare(self._session)
+            self._remove_metrics = add_source(self._readings)
         except BaseException:
             self._exit.close()
             self._session = None
@@ -253,6 +267,7 @@ class RobotAgent:
             self.driver.apply(0.0, 0.0, "idle")
         self._exit.close()
         self._session = None
+        self._remove_metrics()
 
     def run(self, duration: float | None = None) -> None:
         """Run until `duration` s have passed (forever if None) or KeyboardInterrupt."""
@@ -390,7 +405,10 @@ class RobotAgent:
         if self._sent.get(cmd.seq) != cmd.stamp:
             return UNKNOWN_SCAN  # not the answer to any scan this agent sent
         self.metrics.latencies.append(now - cmd.stamp)
+        self._recent.add(now - cmd.stamp)
+        ROUND_TRIP.labels(self.robot_id).observe(now - cmd.stamp)
         if self.watchdog.on_command(cmd, now):
+            observe_trace(cmd.trace)
             return None
         return str(self.watchdog.last_drop)
 
@@ -470,10 +488,29 @@ class RobotAgent:
             state = self._status_state(watchdog_state, shield_state, odom.x, odom.y)
             self.metrics.watchdog_durations[watchdog_state] += elapsed
             self.metrics.state_durations[state] += elapsed
+            self._count_interventions(watchdog_state, shield_state)
         self.driver.apply(v, w, state)
         if state != self.state:
             log.info("robot %s: %s -> %s", self.robot_id, self.state, state)
             self.state = state
+
+    def _count_interventions(self, watchdog_state: str, shield_state: str) -> None:
+        """Count each stop the watchdog begins and each slowing or stop the shield begins."""
+        m = self.metrics
+        if watchdog_state in STOPPED_STATES and watchdog_state != self.watchdog_state:
+            m.watchdog_stops[watchdog_state] += 1
+        if shield_state != "clear" and shield_state != self._shield_state:
+            m.shield_interventions[shield_state] += 1
+        self.watchdog_state, self._shield_state = watchdog_state, shield_state
+
+    def _readings(self):
+        """This agent's Prometheus readings (common.metrics source), taken under its lock."""
+        with self._lock:
+            return list(
+                agent_readings(
+                    self.robot_id, self.metrics, self.state, self.watchdog_state, self._goals_tally
+                )
+            )
 
     def _status_state(
         self, watchdog_state: str, shield_state: str, x: float, y: float
@@ -506,7 +543,12 @@ class RobotAgent:
                 command_age=None if cmd is None else max(0.0, now - cmd.stamp),
                 distance_to_goal=self._distance_to_goal(odom.x, odom.y),
                 detail=f"accepted {m.accepted}, dropped {m.dropped.total()}, rejected {m.rejected}",
+                round_trip=self._recent.latest(),
+                round_trip_p99=self._recent.p99(),
+                shield_interventions=m.shield_interventions.total(),
+                watchdog_stops=m.watchdog_stops.total(),
             )
+            self._goals_tally.note(status)
         self._status_pub.put(encode(status))
 
     def _publish_goal(self, now: float) -> None:

@@ -41,6 +41,7 @@ from common.codec import MessageError, decode, encode
 from common.config import SacpSettings, ZenohSettings
 from common.costmap import CostmapParams
 from common.keys import Topic
+from common.metrics import MetricsSettings, add_source, service_readings
 from common.robot import RobotModel
 
 log = logging.getLogger(__name__)
@@ -81,6 +82,10 @@ class ServiceSettings(SacpSettings):
     key_prefix: str = Field(
         keys.DEFAULT_PREFIX,
         description="First chunk(s) of every key, so several deployments can share a mesh.",
+    )
+    metrics: MetricsSettings = Field(
+        default_factory=MetricsSettings,
+        description="Prometheus endpoint of the process (SACP_METRICS__PORT; off by default).",
     )
 
 
@@ -284,6 +289,7 @@ class ZenohService(ABC):
         self._running = threading.Event()
         self._started = time.monotonic()
         self._last_reject_log: dict[str, float] = {}
+        self._remove_metrics: Callable[[], None] = lambda: None
 
     # --- subclass hooks --------------------------------------------------------------------
 
@@ -321,12 +327,15 @@ class ZenohService(ABC):
                 keys.service_alive_key(self.name, self.instance, prefix=self.prefix)
             )
         )
+        # Its metrics are its health, read at each scrape: the two cannot disagree.
+        self._remove_metrics = add_source(lambda: service_readings(self.health()))
         log.info("%s service %s serving", self.name, self.instance)
         return self
 
     def close(self) -> None:
         """Stop the workers, then undeclare the token, queryable, subscribers and publishers."""
         self._running.clear()
+        self._remove_metrics()
         for slot in self._slots:
             slot.close()
         for worker in self._workers:

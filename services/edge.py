@@ -17,6 +17,7 @@ import zenoh
 from pydantic import Field
 
 from common.grid import OccupancyGrid, load_map
+from common.metrics import metrics_endpoint
 from common.transport import open_session
 from services.admission import AdmissionParams
 from services.base import ZenohService
@@ -117,7 +118,7 @@ def run_edge(
     """Serve until `stop` is set (forever if None); `ready` is set once every service serves."""
     names = selected_services(only)
     stages = make_stages(settings, names)
-    with open_session(settings.zenoh) as session:
+    with metrics_endpoint(settings.metrics), open_session(settings.zenoh) as session:
         services = start_services(session, settings, stages)
         try:
             log.info(
@@ -141,7 +142,7 @@ def run_worker(
 ) -> None:
     """Serve as one pipeline worker until `stop` is set; `ready` (an Event) once serving."""
     stages = make_stages(settings, SERVICE_NAMES)  # before the session: bad settings fail first
-    with open_session(settings.zenoh) as session:
+    with metrics_endpoint(settings.metrics), open_session(settings.zenoh) as session:
         worker = PipelineWorker(
             session, stages["costmap"], stages["waypoint"], stages["inference"], settings, replicas
         ).start()

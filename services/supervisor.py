@@ -50,8 +50,13 @@ def default_workers() -> int:
 
 def worker_settings(settings: EdgeSettings, index: int) -> EdgeSettings:
     """The settings of worker `index`: its own instance name; a client of this process's
-    router unless the edge already connects to a router of its own."""
+    router unless the edge already connects to a router of its own; its own metrics port,
+    the edge's plus `index` (each worker a Prometheus target of its own)."""
     update: dict[str, Any] = {"instance": f"{settings.instance}-w{index}"}
+    if settings.metrics.port:
+        update["metrics"] = settings.metrics.model_copy(
+            update={"port": settings.metrics.port + index}
+        )
     if settings.zenoh.mode != "client":
         update["zenoh"] = ZenohSettings(
             mode="client", connect=_local(settings.zenoh.listen), listen=[]

@@ -29,6 +29,7 @@ import zenoh
 
 from common.keys import Topic
 from common.messages import Goal, LaserScan, Odometry, Refusal, VelocityCommand
+from common.metrics import BATCH_SIZE
 from services.admission import Admission
 from services.base import COMMAND_QOS, SeqPairs, ZenohService
 from services.costmap.stage import CostmapStage
@@ -194,6 +195,7 @@ class PipelineWorker(ZenohService):
 
     def _plan_and_send(self, pairs: list[Pair]) -> None:
         self.counters.count("batches")
+        BATCH_SIZE.labels(self.instance).observe(len(pairs))
         commands, failures = plan_or_each(self.inference_stage, pairs)
         if failures:
             self.counters.count("errors", failures)

@@ -22,8 +22,10 @@ from typing import TYPE_CHECKING, Any
 
 from common import keys
 from common.config import AgentZenohSettings
+from common.metrics import metrics_endpoint
 from robot_agent.agent import PLANNERS, AgentSettings, RobotAgent
 from sacplanner.extras import install_hint, missing_extra
+from sacplanner.metrics_options import add_metrics_options, metrics_settings
 
 if TYPE_CHECKING:
     from sim.driver import SimRobot, SimWorld
@@ -85,6 +87,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="PATH",
         help="sim: write every robot's trajectory and summary here as JSON at the end",
     )
+    add_metrics_options(parser, "one endpoint for every robot of this process")
     parser.set_defaults(func=run)
 
 
@@ -110,14 +113,18 @@ def run(args: argparse.Namespace) -> int:
         return 2
     robot_ids = args.robot_ids or [settings.robot_id]
     try:
-        if args.driver == "ros2":
-            return _run_ros2(robot_ids, settings, args.duration)
-        return _run_sim(robot_ids, settings, args)
+        with metrics_endpoint(settings.metrics):
+            if args.driver == "ros2":
+                return _run_ros2(robot_ids, settings, args.duration)
+            return _run_sim(robot_ids, settings, args)
     except TimeoutError as err:  # the edge never answered
         print(
             f"error: {err}; is the edge up (`sacplanner serve`) or --connect right?",
             file=sys.stderr,
         )
+        return 1
+    except OSError as err:  # the metrics port is taken
+        print(f"error: cannot serve metrics: {err}", file=sys.stderr)
         return 1
 
 
@@ -128,6 +135,7 @@ def _settings(args: argparse.Namespace) -> AgentSettings:
         update["zenoh"] = AgentZenohSettings(connect=args.connect)
     if args.planner:
         update["planner"] = args.planner
+    update["metrics"] = metrics_settings(args, settings.metrics)
     return settings.model_copy(update=update)
 
 

@@ -5,8 +5,10 @@ from __future__ import annotations
 import threading
 
 from common.config import ZenohSettings
+from common.metrics import MetricsSettings, metrics_endpoint
 from common.transport import run_router
 from sacplanner.commands.serve import stop_on_signals
+from sacplanner.metrics_options import add_metrics_options, metrics_settings
 
 
 def register(sub) -> None:
@@ -17,12 +19,13 @@ def register(sub) -> None:
         metavar="EP",
         help="endpoint to listen on (repeatable; default SACP_ZENOH__LISTEN or tcp/127.0.0.1:7447)",
     )
+    add_metrics_options(p, "the router's process figures (CPU, memory, open files)")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     settings = ZenohSettings(listen=args.listen) if args.listen else ZenohSettings()
     stop = threading.Event()
-    with stop_on_signals(stop):
+    with stop_on_signals(stop), metrics_endpoint(metrics_settings(args, MetricsSettings())):
         run_router(settings, stop)
     return 0

@@ -21,6 +21,7 @@ import zenoh
 
 from common.config import ZenohSettings
 from common.grid import MapFormatError
+from sacplanner.metrics_options import add_metrics_options, metrics_settings
 from services.edge import SERVICE_NAMES, EdgeSettings, run_edge
 from services.inference.registry import PLANNER_NAMES
 from services.supervisor import WorkerStartError, default_workers, serve_workers
@@ -61,6 +62,7 @@ def register(sub) -> None:
         metavar="K",
         help="with --workers: each robot served by its K highest workers (default 1)",
     )
+    add_metrics_options(p, "each worker serves on PORT + its index (0..N-1)")
     p.set_defaults(func=run)
 
 
@@ -73,10 +75,11 @@ def edge_settings(args) -> EdgeSettings:
         "policy_path": str(args.policy) if args.policy else None,
         "instance": args.instance,
     }
-    return EdgeSettings(
+    settings = EdgeSettings(
         zenoh=ZenohSettings(**_present(zenoh_given)),
         **_present(given),
     )
+    return settings.model_copy(update={"metrics": metrics_settings(args, settings.metrics)})
 
 
 def _present(options: dict) -> dict:
@@ -115,5 +118,8 @@ def run(args) -> int:
         return 1
     except zenoh.ZError as err:  # e.g. the listen port is taken by another edge
         print(f"sacplanner serve: cannot open the Zenoh session: {err}", file=sys.stderr)
+        return 1
+    except OSError as err:  # the metrics port is taken
+        print(f"sacplanner serve: cannot serve metrics: {err}", file=sys.stderr)
         return 1
     return 0
