@@ -38,9 +38,13 @@ from common import keys
 from common.codec import MessageError, decode, encode
 from common.config import AgentZenohSettings, SacpSettings
 from common.messages import (
+    RECOVERY_PLANNER_PREFIX,
     Goal,
+    GoalCancel,
+    GoalResult,
     Odometry,
     Refusal,
+    ShieldVerdict,
     Status,
     StatusState,
     VelocityCommand,
@@ -50,6 +54,7 @@ from common.robot import CONTROL_PERIOD_S, GOAL_TOLERANCE_M, RobotModel
 from common.stats import percentiles_ms
 from common.transport import is_connected, open_session_retrying
 from robot_agent.drivers.base import Driver, GoalPose, SensorFrame
+from robot_agent.recovery import RecoveryMotion, RecoveryMotionParams
 from robot_agent.shield import SafetyShield
 from robot_agent.telemetry import GoalTally, RecentRoundTrips, agent_readings
 from robot_agent.watchdog import DEFAULT_COMMAND_TIMEOUT, DEFAULT_MAX_COMMAND_AGE, LatencyWatchdog
@@ -64,6 +69,7 @@ LATENCY_SAMPLES = 100_000
 SENSOR_WAIT_S = 0.1  # how often the sensor thread looks at the stop flag
 WARNING_INTERVAL_S = 1.0  # a flood of bad commands logs once a second, with the count
 STOPPED_STATES = ("stopped_timeout", "stopped_stale", "stopped_session")
+SHIELD_SEVERITY = ("clear", "shield_slow", "shield_stop")  # the verdicts, mildest first
 
 
 class ShieldSettings(BaseModel):
@@ -141,6 +147,10 @@ class AgentSettings(SacpSettings):
         description="Footprint, drive limits and LiDAR (SACP_ROBOT__LIMITS__V_MAX=...).",
     )
     shield: ShieldSettings = Field(default_factory=ShieldSettings)
+    recovery: RecoveryMotionParams = Field(
+        default_factory=RecoveryMotionParams,
+        description="The recovery motions the edge may ask for (robot_agent.recovery).",
+    )
     zenoh: AgentZenohSettings = Field(default_factory=AgentZenohSettings)
     metrics: MetricsSettings = Field(
         default_factory=MetricsSettings,
@@ -228,6 +238,10 @@ class RobotAgent:
         # Unique across restarts of this agent: the edge replans on a goal_id it has not seen.
         self._goal_id = time.time_ns() // 1_000_000
         self._goal: GoalPose | None = None
+        self.recovery = RecoveryMotion(s.recovery, s.robot.limits)
+        self._shield_verdict: ShieldVerdict = "clear"  # the worst since the last scan sent
+        self._result: GoalResult | None = None  # the edge's latest verdict on the goal
+        self._cancelled: int | None = None  # goal cancelled: the robot stands until a new one
         self._last_warning: dict[str, float] = {}
         self._exit = ExitStack()
         self._threads: list[threading.Thread] = []
@@ -296,6 +310,7 @@ class RobotAgent:
         self._status_pub = publisher(keys.Topic.STATUS, zenoh.Priority.DATA)
         self._goal_pub = publisher(keys.Topic.GOAL, zenoh.Priority.DATA)
         self._planner_pub = publisher(keys.Topic.PLANNER, zenoh.Priority.DATA)
+        self._cancel_pub = publisher(keys.Topic.CANCEL, zenoh.Priority.DATA)
         self._token = session.liveliness().declare_token(
             keys.robot_alive_key(self.robot_id, prefix=prefix)
         )
@@ -304,6 +319,13 @@ class RobotAgent:
         )
         self._refusal_sub = session.declare_subscriber(
             keys.robot_key(self.robot_id, keys.Topic.REFUSAL, prefix=prefix), self._on_refusal
+        )
+        self._result_sub = session.declare_subscriber(
+            keys.robot_key(self.robot_id, keys.Topic.GOAL_RESULT, prefix=prefix),
+            self._on_goal_result,
+        )
+        self._cancel_sub = session.declare_subscriber(  # an operator's cancel stops us at once
+            keys.robot_key(self.robot_id, keys.Topic.CANCEL, prefix=prefix), self._on_cancel
         )
         self._service_subs = [
             session.liveliness().declare_subscriber(
@@ -339,7 +361,9 @@ class RobotAgent:
                 yaw=odom.yaw,
                 v=odom.v,
                 w=odom.w,
+                shield=self._shield_verdict,
             )
+            self._shield_verdict = "clear"
             scan_msg = frame.geometry.to_laserscan(self.robot_id, seq, frame.stamp, frame.ranges)
             # Registered before sending: the answer may come back before put() returns.
             self._sent[seq] = frame.stamp
@@ -347,6 +371,7 @@ class RobotAgent:
                 self._sent.popitem(last=False)
             if self.shield is not None:
                 self.shield.set_scan(scan_msg, (odom.x, odom.y, odom.yaw))
+            self.recovery.set_scan(scan_msg, (odom.x, odom.y, odom.yaw))
             self.metrics.scans_sent += 1
         self._odom_pub.put(encode(odom_msg))
         self._scan_pub.put(encode(scan_msg))
@@ -482,9 +507,12 @@ class RobotAgent:
                 edge_ok = edge_ok and bool(self._services_alive)
             self.watchdog.set_session(edge_ok)
             v, w, watchdog_state = self.watchdog.output(now, odom.v, odom.w, self._control_period)
+            v, w = self._recovery_or_cancel(v, w, watchdog_state, odom)
             shield_state = "clear"
             if self.shield is not None:
                 v, w, shield_state = self.shield.filter(v, w, (odom.x, odom.y, odom.yaw))
+            verdicts = (self._shield_verdict, shield_state)
+            self._shield_verdict = max(verdicts, key=SHIELD_SEVERITY.index)
             state = self._status_state(watchdog_state, shield_state, odom.x, odom.y)
             self.metrics.watchdog_durations[watchdog_state] += elapsed
             self.metrics.state_durations[state] += elapsed
@@ -511,6 +539,20 @@ class RobotAgent:
                     self.robot_id, self.metrics, self.state, self.watchdog_state, self._goals_tally
                 )
             )
+
+    def _recovery_or_cancel(self, v: float, w: float, watchdog_state: str, odom) -> tuple:
+        """The command before the shield (lock held): a stop once the goal is cancelled, the
+        recovery motion while the edge's fresh commands ask for one, else the edge's."""
+        pose = (odom.x, odom.y, odom.yaw)
+        cmd = self.watchdog.command
+        if self._cancelled is not None:
+            self.recovery.stop()
+            return self.settings.robot.limits.ramp(odom.v, odom.w, 0.0, 0.0, self._control_period)
+        if watchdog_state == "driving" and cmd.planner.startswith(RECOVERY_PLANNER_PREFIX):
+            return self.recovery.command(cmd.planner.removeprefix(RECOVERY_PLANNER_PREFIX), pose)
+        self.recovery.stop()
+        self.recovery.record(pose)
+        return v, w
 
     def _status_state(
         self, watchdog_state: str, shield_state: str, x: float, y: float
@@ -543,6 +585,7 @@ class RobotAgent:
                 command_age=None if cmd is None else max(0.0, now - cmd.stamp),
                 distance_to_goal=self._distance_to_goal(odom.x, odom.y),
                 detail=f"accepted {m.accepted}, dropped {m.dropped.total()}, rejected {m.rejected}",
+                **self._goal_fields(),
                 round_trip=self._recent.latest(),
                 round_trip_p99=self._recent.p99(),
                 shield_interventions=m.shield_interventions.total(),
@@ -551,12 +594,108 @@ class RobotAgent:
             self._goals_tally.note(status)
         self._status_pub.put(encode(status))
 
+    def _goal_fields(self) -> dict[str, Any]:
+        """The status's goal fields (lock held): the edge's latest verdict on the goal, or a
+        cancel of ours it has not confirmed yet, or just our goal's id."""
+        result, cancelled = self._result, self._cancelled
+        if cancelled is not None and (
+            result is None or result.goal_id != cancelled or result.outcome == "active"
+        ):
+            return {"goal_id": cancelled, "goal_outcome": "cancelled", "goal_reason": "cancelled"}
+        if result is None:
+            return {"goal_id": self._goal_id if self._goal is not None else None}
+        return {
+            "goal_id": result.goal_id,
+            "goal_outcome": result.outcome,
+            "goal_reason": result.reason,
+            "recoveries": result.recoveries,
+            "recovery": result.recovery,
+        }
+
+    # -- goals -----------------------------------------------------------------------------
+    def cancel_goal(self) -> int | None:
+        """Cancel the current goal: the robot stops at once (within its deceleration limits),
+        the edge ends the goal as cancelled, and it is no longer re-sent. Its id, or None
+        without a goal."""
+        with self._lock:
+            goal_id = self._current_goal_id()
+            if goal_id is None:
+                return None
+            self._cancelled = goal_id
+        self._wake.set()
+        log.info("robot %s: goal %d cancelled", self.robot_id, goal_id)
+        self._send_cancel(goal_id, time.monotonic())
+        return goal_id
+
+    def _current_goal_id(self) -> int | None:
+        """The goal the edge follows for us (lock held): the one its verdicts are about,
+        else our own."""
+        if self._result is not None:
+            return self._result.goal_id
+        return self._goal_id if self._goal is not None else None
+
+    def _send_cancel(self, goal_id: int, now: float) -> None:
+        cancel = GoalCancel(robot_id=self.robot_id, stamp=now, goal_id=goal_id)
+        self._cancel_pub.put(encode(cancel))
+
+    def _on_cancel(self, sample: zenoh.Sample) -> None:
+        """A cancel on our key (an operator's, or our own): stop if it is our goal's."""
+        try:
+            cancel = decode(sample.payload, GoalCancel)
+        except MessageError as err:
+            self._reject("malformed", f"malformed cancel rejected: {err}")
+            return
+        with self._lock:
+            if cancel.robot_id != self.robot_id or cancel.goal_id != self._current_goal_id():
+                return
+            new = self._cancelled != cancel.goal_id
+            self._cancelled = cancel.goal_id
+        if new:
+            log.info("robot %s: goal %d cancelled on request", self.robot_id, cancel.goal_id)
+        self._wake.set()
+
+    def _on_goal_result(self, sample: zenoh.Sample) -> None:
+        try:
+            result = decode(sample.payload, GoalResult)
+        except MessageError as err:
+            self._reject("malformed", f"malformed goal_result rejected: {err}")
+            return
+        if result.robot_id != self.robot_id:
+            self._reject("wrong_robot", f"goal_result on {self.robot_id}'s key is for another")
+            return
+        with self._lock:
+            previous, self._result = self._result, result
+            if self._cancelled not in (None, result.goal_id) and result.outcome == "active":
+                self._cancelled = None  # the edge follows a newer goal (an operator's)
+        seen = None if previous is None else (previous.goal_id, previous.outcome, previous.recovery)
+        if seen != (result.goal_id, result.outcome, result.recovery):
+            log.info(
+                "robot %s: goal %d %s%s%s",
+                self.robot_id,
+                result.goal_id,
+                result.outcome,
+                f", recovery {result.recovery}" if result.recovery else "",
+                f" ({result.reason})" if result.reason else "",
+            )
+
     def _publish_goal(self, now: float) -> None:
         goal = self.driver.goal()
         if goal is not None:
             if self._goal is not None and goal != self._goal:
-                self._goal_id += 1
+                with self._lock:
+                    self._goal_id += 1
+                    self._result, self._cancelled = None, None
             self._goal = goal
+            with self._lock:
+                cancelled = self._cancelled == self._goal_id
+                result = self._result
+            ended = result is not None and result.goal_id == self._goal_id
+            ended = ended and result.outcome != "active"
+            if cancelled and not (ended and result.outcome == "cancelled"):
+                self._send_cancel(self._goal_id, now)  # until the edge has heard it
+            if cancelled or ended:
+                goal = None  # an ended goal is not re-sent: the edge would not restart it
+        if goal is not None:
             message = Goal(
                 robot_id=self.robot_id,
                 stamp=now,
