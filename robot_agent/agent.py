@@ -447,7 +447,7 @@ class RobotAgent:
         now = time.monotonic()
         if now - self._last_warning.get(kind, -math.inf) >= WARNING_INTERVAL_S:
             self._last_warning[kind] = now
-            log.warning(message)
+            log.warning(message, extra={"robot_id": self.robot_id, "event": kind})
 
     def _on_service_liveliness(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
@@ -519,7 +519,17 @@ class RobotAgent:
             self._count_interventions(watchdog_state, shield_state)
         self.driver.apply(v, w, state)
         if state != self.state:
-            log.info("robot %s: %s -> %s", self.robot_id, self.state, state)
+            log.info(
+                "robot %s: %s -> %s",
+                self.robot_id,
+                self.state,
+                state,
+                extra={
+                    "robot_id": self.robot_id,
+                    "event": "state",
+                    "fields": {"from": self.state, "to": state},
+                },
+            )
             self.state = state
 
     def _count_interventions(self, watchdog_state: str, shield_state: str) -> None:

@@ -10,8 +10,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 
+from common.logs import FORMAT_VARIABLE, LOG_FORMATS, setup_logging
 from sacplanner.extras import install_hint, missing_extra
 
 COMMAND_MODULES = (
@@ -29,6 +31,8 @@ COMMAND_MODULES = (
     "agent",
     "demo",
     "link",
+    "top",
+    "dashboard",
 )
 # A module whose command has another name (for the stand-in of a missing extra).
 COMMAND_NAMES = {"evaluate": "eval"}
@@ -58,6 +62,12 @@ def _build_parser(unavailable: dict[str, ModuleNotFoundError]) -> argparse.Argum
         prog="sacplanner", description="SACPlanner Edge: cloud-offloaded local planning."
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument(
+        "--log-format",
+        choices=LOG_FORMATS,
+        default=os.environ.get(FORMAT_VARIABLE) or "text",
+        help="text lines, or one JSON object a line (SACP_LOG_FORMAT; default text)",
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMAND_MODULES:
         if name in unavailable:
@@ -94,10 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     args, unknown = parser.parse_known_args(argv)
     if unknown and not getattr(args, "takes_any_arguments", False):
         parser.error(f"unrecognized arguments: {' '.join(unknown)}")
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.INFO,
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
+    os.environ[FORMAT_VARIABLE] = args.log_format  # the processes it starts log alike
+    setup_logging(logging.DEBUG if args.verbose else logging.INFO, args.log_format, args.command)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:

@@ -27,6 +27,7 @@ from typing import Any
 
 from common.config import ZenohSettings
 from common.grid import load_map
+from common.logs import PROCESS_TEXT_FORMAT, setup_logging
 from common.transport import open_session
 from services.edge import EdgeSettings, run_worker
 from services.inference.registry import check_planners
@@ -171,9 +172,8 @@ def _preflight(settings: EdgeSettings) -> None:
 
 def _worker_main(settings_json: dict, replicas: int, ready: Any) -> None:
     """A worker process: serve until SIGTERM or SIGINT."""
-    logging.basicConfig(
-        level=logging.INFO, format="%(asctime)s %(levelname)s %(processName)s %(name)s: %(message)s"
-    )
+    # SACP_LOG_FORMAT, as serve's; text lines name the worker (its process's name).
+    setup_logging(process=settings_json.get("instance"), text_format=PROCESS_TEXT_FORMAT)
     # One worker per core: the policy's forward pass on one thread (read when torch loads,
     # which is later, with the policy), so N workers do not each spread over N cores.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
