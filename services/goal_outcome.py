@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -121,10 +122,17 @@ class GoalSupervisor:
         self._robots: dict[str, _Followed] = {}
         self._cancelled: dict[str, int] = {}  # robot -> goal id cancelled before its first tick
         self.counters: Counter[str] = Counter()
+        # Cancels come on a subscriber's thread, ticks on the pipeline's; nothing is called
+        # out while it is held but the stages' clear and replan, which take no lock of ours.
+        self._lock = threading.Lock()
 
     def cancel(self, robot_id: str, goal_id: int) -> bool:
         """End `goal_id` of this robot as cancelled; False if it is not its active goal (a
         goal not seen yet is cancelled on its first tick)."""
+        with self._lock:
+            return self._cancel(robot_id, goal_id)
+
+    def _cancel(self, robot_id: str, goal_id: int) -> bool:
         followed = self._robots.get(robot_id)
         if followed is None or followed.goal_id != goal_id:
             self._cancelled[robot_id] = goal_id
@@ -135,16 +143,27 @@ class GoalSupervisor:
         return True
 
     def forget(self, robot_id: str) -> None:
-        self._robots.pop(robot_id, None)
-        self._cancelled.pop(robot_id, None)
+        with self._lock:
+            self._robots.pop(robot_id, None)
+            self._cancelled.pop(robot_id, None)
 
     def history(self, robot_id: str) -> list[str]:
         """The recoveries started for this robot's current goal, in order."""
-        followed = self._robots.get(robot_id)
-        return list(followed.history) if followed else []
+        with self._lock:
+            followed = self._robots.get(robot_id)
+            return list(followed.history) if followed else []
 
     def snapshot(self) -> dict[str, dict]:
         """Per robot: its goal's id, outcome, reason, recoveries and the recovery running."""
+        with self._lock:
+            return self._snapshot()
+
+    def health(self) -> dict:
+        """The health fields: ``goals`` (the snapshot) and the event counts."""
+        with self._lock:
+            return {"goals": self._snapshot(), **{e: self.counters[e] for e in EVENTS}}
+
+    def _snapshot(self) -> dict[str, dict]:
         return {
             robot_id: {
                 "goal_id": f.goal_id,
@@ -166,6 +185,10 @@ class GoalSupervisor:
     ) -> tuple[Waypoint, GoalResult | None]:
         """The waypoint to plan this tick on (with the recovery running, or the goal's end)
         and the GoalResult to send now (None: nothing new, and not due)."""
+        with self._lock:
+            return self._review(waypoint, position, shield, plan_status, planner)
+
+    def _review(self, waypoint, position, shield, plan_status, planner):
         robot_id, t = waypoint.robot_id, waypoint.stamp
         followed = self._robots.get(robot_id)
         if followed is None or followed.goal_id != waypoint.goal_id:
@@ -275,3 +298,17 @@ class GoalSupervisor:
             recoveries=followed.recoveries,
             recovery=followed.recovery,
         )
+
+
+def review_goal(
+    goals: GoalSupervisor,
+    waypoint_stage,
+    waypoint: Waypoint,
+    position: tuple[float, float],
+    shield: ShieldVerdict,
+    planner: str,
+) -> tuple[Waypoint, GoalResult | None]:
+    """`goals.review` of one tick, with the plan status of the robot's plan in the stage
+    (a services.waypoint.stage.WaypointStage)."""
+    plan = waypoint_stage.plan_of(waypoint.robot_id)
+    return goals.review(waypoint, position, shield, plan.status if plan else None, planner)

@@ -28,11 +28,12 @@ from typing import TYPE_CHECKING
 import zenoh
 
 from common.keys import Topic
-from common.messages import Goal, LaserScan, Odometry, Refusal, VelocityCommand
+from common.messages import Goal, GoalCancel, LaserScan, Odometry, Refusal, VelocityCommand
 from common.metrics import BATCH_SIZE
 from services.admission import Admission
 from services.base import COMMAND_QOS, SeqPairs, ZenohService
 from services.costmap.stage import CostmapStage
+from services.goal_outcome import GoalSupervisor, review_goal
 from services.inference.service import PlannerChoice
 from services.inference.stage import InferenceStage, Pair, plan_or_each
 from services.sharding import WORKER_SERVICE, Membership
@@ -78,6 +79,12 @@ class PipelineWorker(ZenohService):
         self._ticks = self.new_slot()  # robot_id -> (Odometry, LaserScan) of one seq
         self._goals: dict[str, Goal] = {}
         self._served: set[str] = set()  # robots whose pipeline state this worker holds
+        self.goals = GoalSupervisor(
+            settings.goals,
+            clear_obstacles=costmap.forget,
+            request_replan=waypoint.request_replan,
+            has_sp="sp" in inference.planners,
+        )
 
     # --- ZenohService hooks ----------------------------------------------------------------
 
@@ -86,6 +93,7 @@ class PipelineWorker(ZenohService):
         self.subscribe(Topic.ODOM, Odometry, self._on_odometry)
         self.subscribe(Topic.SCAN, LaserScan, self._on_scan)
         self.subscribe(Topic.GOAL, Goal, self._on_goal)
+        self.subscribe(Topic.CANCEL, GoalCancel, lambda rid, c: self.goals.cancel(rid, c.goal_id))
         self.subscribe(Topic.PLANNER, PlannerChoice, self._on_planner_choice)
         self.spawn_worker("pipeline", self._serve_ready)
 
@@ -95,6 +103,7 @@ class PipelineWorker(ZenohService):
         self.membership.forget(robot_id)
         self.inference_stage.forget(robot_id)
         self._goals.pop(robot_id, None)
+        self.goals.forget(robot_id)
 
     def health(self) -> dict:
         health = super().health()
@@ -102,6 +111,7 @@ class PipelineWorker(ZenohService):
             health["owned"] = sorted(self._served)
         health["workers"] = sorted(self.membership.workers)
         health["pid"] = os.getpid()
+        health.update(self.goals.health())
         cost = self.admission.cost_s
         health["admission"] = {
             "admitted": len(self.admission.admitted),
@@ -167,6 +177,7 @@ class PipelineWorker(ZenohService):
         self.costmap_stage.forget(robot_id)
         self.waypoint_stage.forget(robot_id)
         self.inference_stage.forget_history(robot_id)
+        self.goals.forget(robot_id)
         self._pairs.forget(robot_id)
         self._served.discard(robot_id)
 
@@ -213,6 +224,17 @@ class PipelineWorker(ZenohService):
         if waypoint is None:
             self.counters.count("no_goal")
             return
+        planner = self.inference_stage.planner_of(robot_id)
+        waypoint, result = review_goal(
+            self.goals,
+            self.waypoint_stage,
+            waypoint,
+            (odometry.x, odometry.y),
+            odometry.shield,
+            planner,
+        )
+        if result is not None:
+            self.publish(robot_id, Topic.GOAL_RESULT, result, COMMAND_QOS)
         pairs.append((costmap, waypoint))
 
     def _send(self, command: VelocityCommand) -> None:
