@@ -6,6 +6,9 @@ import os
 import random
 import re
 import socket
+import struct
+import threading
+import time
 
 # Ports are drawn below the kernel's ephemeral range: a port the OS handed out with bind(0)
 # can be handed out again, or taken as the local end of an outgoing connection, before the
@@ -59,3 +62,56 @@ def free_tcp_port() -> int:
 def loopback_endpoint(port: int | None = None) -> str:
     """A Zenoh TCP endpoint on 127.0.0.1 (a free port unless given)."""
     return f"tcp/127.0.0.1:{free_tcp_port() if port is None else port}"
+
+
+class EchoServer:
+    """A TCP server on 127.0.0.1 that sends back every byte it receives, from one thread per
+    connection; the far end of a link under test."""
+
+    def __init__(self) -> None:
+        self._sock = socket.create_server(("127.0.0.1", 0))
+        self.address: tuple[str, int] = self._sock.getsockname()[:2]
+        self._threads: list[threading.Thread] = []
+        self._accepting = threading.Thread(target=self._accept, daemon=True)
+        self._accepting.start()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                conn, _ = self._sock.accept()
+            except OSError:  # closed
+                return
+            thread = threading.Thread(target=self._echo, args=(conn,), daemon=True)
+            thread.start()
+            self._threads.append(thread)
+
+    @staticmethod
+    def _echo(conn: socket.socket) -> None:
+        with conn:
+            while data := conn.recv(65536):
+                conn.sendall(data)
+
+    def close(self) -> None:
+        self._sock.close()
+
+    def __enter__(self) -> EchoServer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def ping(sock: socket.socket, payload_bytes: int = 8) -> tuple[float, float]:
+    """Send one payload stamped with time.monotonic() and wait for its echo: (sent, received)."""
+    sent = time.monotonic()
+    message = struct.pack("<d", sent).ljust(payload_bytes, b"\0")
+    sock.sendall(message)
+    echoed = b""
+    while len(echoed) < len(message):
+        chunk = sock.recv(len(message) - len(echoed))
+        if not chunk:
+            raise ConnectionError("the echo closed the connection")
+        echoed += chunk
+    received = time.monotonic()
+    assert struct.unpack("<d", echoed[:8])[0] == sent, "the echo is not this ping's"
+    return sent, received

@@ -18,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import threading
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -84,6 +85,7 @@ class ImpairedLink:
         self._start_error: BaseException | None = None
         self._t0 = 0.0
         self.address: Address = listen
+        self.started_at = 0.0  # time.monotonic() at the start: partitions count from here
 
     # -- life cycle --------------------------------------------------------------------------
     @property
@@ -151,6 +153,7 @@ class ImpairedLink:
             return
         self.address = self._server.sockets[0].getsockname()[:2]
         self._t0 = loop.time()
+        self.started_at = time.monotonic() - (loop.time() - self._t0)
         self._started.set()
         try:
             loop.run_forever()
