@@ -8,6 +8,7 @@ Arrays are (rows = y, cols = x) with cell [0, 0] at ``origin``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -121,7 +122,7 @@ def inflate(lethal: np.ndarray, params: CostmapParams) -> np.ndarray:
     """Inflation costs (uint8) for a boolean lethal mask, as costmap_2d's inflation layer."""
     if not lethal.any():
         return np.zeros(lethal.shape, np.uint8)
-    free = np.where(lethal, 0, 1).astype(np.uint8)
+    free = np.ascontiguousarray(~lethal).view(np.uint8)  # 1 off the obstacles, 0 on them
     dist = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)  # exact, in cells
     table = _inflation_table(
         params.resolution,
@@ -129,10 +130,25 @@ def inflate(lethal: np.ndarray, params: CostmapParams) -> np.ndarray:
         params.inflation_radius,
         params.cost_scaling_factor,
     )
-    idx = np.minimum((dist * _LUT_STEPS).astype(np.int32), len(table) - 1)
-    cost = table[idx]
+    steps = np.minimum(dist * _LUT_STEPS, len(table) - 1, out=dist)
+    if len(table) <= 256:  # the usual case: an 8-bit index, one table lookup in OpenCV
+        cost = cv2.LUT(steps.astype(np.uint8), _lut256(table))
+    else:
+        cost = table[steps.astype(np.int32)]
     cost[lethal] = LETHAL
     return cost
+
+
+@lru_cache(maxsize=16)
+def _lut256_cached(table_bytes: bytes) -> np.ndarray:
+    lut = np.zeros(256, np.uint8)
+    lut[: len(table_bytes)] = np.frombuffer(table_bytes, np.uint8)
+    return lut
+
+
+def _lut256(table: np.ndarray) -> np.ndarray:
+    """`table` padded to the 256 entries cv2.LUT takes."""
+    return _lut256_cached(table.tobytes())
 
 
 _SHIFT = 4  # fixed-point bits for sub-cell polygon vertices
@@ -158,6 +174,16 @@ class LayeredCostmap:
         self._obstacle = np.full((self.rows, self.cols), fill, np.uint8)
         self._cell = None  # lattice index of the window's lower-left cell
         self._lattice = (static_map.origin_x, static_map.origin_y) if static_map else (0.0, 0.0)
+        self._unseen = UNKNOWN if self.params.track_unknown_space else FREE
+        # The map's costs, once: each tick's static layer is a crop of them.
+        self._static_costs = None if static_map is None else self._map_costs(static_map)
+
+    def _map_costs(self, static_map: OccupancyGrid) -> OccupancyGrid:
+        costs = np.zeros(static_map.data.shape, np.uint8)
+        costs[static_map.data >= OCCUPIED_THRESHOLD] = LETHAL
+        if self.params.track_unknown_space:
+            costs[static_map.data < 0] = UNKNOWN
+        return dataclasses.replace(static_map, data=costs)
 
     @property
     def origin(self) -> tuple[float, float]:
@@ -247,15 +273,10 @@ class LayeredCostmap:
 
     def static_layer(self) -> np.ndarray:
         """The static layer in the current window (uint8 costs)."""
-        out = np.zeros((self.rows, self.cols), np.uint8)
-        if self.static_map is None:
-            return out
+        if self._static_costs is None:
+            return np.zeros((self.rows, self.cols), np.uint8)
         ox, oy = self.origin
-        window = crop_window(self.static_map, ox, oy, self.rows, self.cols)
-        out[window >= OCCUPIED_THRESHOLD] = LETHAL
-        if self.params.track_unknown_space:
-            out[window < 0] = UNKNOWN
-        return out
+        return crop_window(self._static_costs, ox, oy, self.rows, self.cols, fill=self._unseen)
 
     def master(self) -> CostmapGrid:
         static = self.static_layer()

@@ -42,6 +42,14 @@ class EdgeSettings(CostmapServiceSettings, WaypointServiceSettings, InferenceSer
         default_factory=AdmissionParams,
         description="How many robots a pipeline worker serves (SACP_ADMISSION__MAX_ROBOTS, ...).",
     )
+    gather_budget_ms: float = Field(
+        10.0,
+        ge=0,
+        description="A pipeline worker keeps preparing the ticks that arrived while it was "
+        "busy, for up to this long after it started a batch, before one forward pass plans "
+        "them all, ms: under load the policy's fixed cost per pass is shared; with nothing "
+        "pending a tick is planned at once (0: plan what was ready at the start).",
+    )
 
 
 def _costmap_stage(settings: EdgeSettings, static_map: OccupancyGrid | None) -> CostmapStage:

@@ -7,8 +7,10 @@ latest goal), and plans every ready robot in one batch (one forward pass for all
 on the SAC policy): the stages hand over in memory, without the Zenoh hops and the
 encoding that `serve --only` deployments pay between separate services.
 
-No batching wait: the worker takes whatever ticks are ready when it is free; ticks that
-arrive while it works are the next batch. A tick that waited longer than
+No batching wait: the worker takes whatever ticks are ready when it is free, and while it
+prepares their costmaps and waypoints, the ticks that arrive join the same batch (for up to
+`gather_budget_ms`), so under load one forward pass plans many robots; a lone robot's tick
+is planned as soon as it is prepared. A tick that waited longer than
 `pair_deadline_ms` is not planned (``dropped_late``): its answer would come too late.
 Past its capacity a worker refuses the robots beyond it (services.admission): each tick
 of a refused robot gets a `Refusal` instead of being planned (``refused``).
@@ -31,7 +33,7 @@ from common.keys import Topic
 from common.messages import Goal, GoalCancel, LaserScan, Odometry, Refusal, VelocityCommand
 from common.metrics import BATCH_SIZE
 from services.admission import Admission
-from services.base import COMMAND_QOS, SeqPairs, ZenohService
+from services.base import COMMAND_QOS, STAGE_QOS, SeqPairs, ZenohService
 from services.costmap.stage import CostmapStage
 from services.goal_outcome import GoalSupervisor, review_goal
 from services.inference.service import PlannerChoice
@@ -73,6 +75,7 @@ class PipelineWorker(ZenohService):
         )
         self.max_batch = settings.max_batch
         self.pair_deadline_s = settings.pair_deadline_ms / 1000.0
+        self.gather_budget_s = settings.gather_budget_ms / 1000.0
         self.membership = Membership(self.instance, replicas, self._on_workers_changed)
         self.admission = Admission(settings.admission)
         self._pairs: SeqPairs[Odometry, LaserScan] = SeqPairs(self.counters)
@@ -187,22 +190,40 @@ class PipelineWorker(ZenohService):
         ready = self._ticks.take(self.max_batch)
         if not ready:
             return
-        now = started = time.monotonic()
+        started = time.monotonic()
         with self.stage_lock:
             pairs: list[Pair] = []
             prepared = 0
-            for robot_id, ready_at, (odometry, scan) in ready:
-                if now - ready_at > self.pair_deadline_s:
-                    self.counters.count("dropped_late")
-                elif self.is_alive(robot_id) and self.membership.owns(robot_id):
-                    prepared += 1
-                    self.guarded(robot_id, self._prepare, odometry, scan, pairs)
+            while ready:
+                prepared += self._prepare_ready(ready, pairs)
+                ready = self._gather_more(started, len(pairs))
             if pairs:
                 self._plan_and_send(pairs)
         released = self.admission.record_cost(time.monotonic() - started, prepared)
         for robot_id in released:
             self._ticks.discard(robot_id)
         self.counters.count("released", len(released))
+
+    def _prepare_ready(self, ready: list, pairs: list[Pair]) -> int:
+        """Costmap and waypoint of each ready tick still worth answering; how many."""
+        now = time.monotonic()
+        prepared = 0
+        for robot_id, ready_at, (odometry, scan) in ready:
+            if now - ready_at > self.pair_deadline_s:
+                self.counters.count("dropped_late")
+            elif self.is_alive(robot_id) and self.membership.owns(robot_id):
+                prepared += 1
+                self.guarded(robot_id, self._prepare, odometry, scan, pairs)
+        return prepared
+
+    def _gather_more(self, started: float, batched: int) -> list:
+        """The ticks that became ready meanwhile, to share this batch's forward pass: none
+        once the batch is full or its first tick has waited `gather_budget_ms` (never
+        waits for a tick that is not there yet)."""
+        room = self.max_batch - batched
+        if batched == 0 or room <= 0 or time.monotonic() - started >= self.gather_budget_s:
+            return []
+        return self._ticks.take(room, timeout_s=0.0)
 
     def _plan_and_send(self, pairs: list[Pair]) -> None:
         self.counters.count("batches")
@@ -235,6 +256,8 @@ class PipelineWorker(ZenohService):
         )
         if result is not None:
             self.publish(robot_id, Topic.GOAL_RESULT, result, COMMAND_QOS)
+        # The plan stays in memory here; an operator's view (sacplanner dashboard) gets it.
+        self.publish_if_watched(robot_id, Topic.WAYPOINT, waypoint, STAGE_QOS)
         pairs.append((costmap, waypoint))
 
     def _send(self, command: VelocityCommand) -> None:

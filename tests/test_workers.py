@@ -13,17 +13,22 @@ import time
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
 
+import numpy as np
 import pytest
 from netutil import loopback_endpoint
 from waiting import wait_for
 
 from common import keys
+from common.codec import decode, encode
 from common.config import AgentZenohSettings, ZenohSettings
+from common.messages import Goal, Odometry, VelocityCommand
+from common.robot import DEFAULT_ROBOT
 from common.transport import open_session, open_session_retrying, run_router
 from robot_agent.agent import AgentSettings, RobotAgent
 from sacplanner.cli import main as cli_main
 from sacplanner.commands.health import pipeline_names
 from services.admission import Admission, AdmissionParams
+from services.costmap.stage import CostmapStage
 from services.edge import SERVICE_NAMES, EdgeSettings, make_stages
 from services.sharding import WORKER_SERVICE, Membership, owners
 from services.worker import PipelineWorker
@@ -331,3 +336,77 @@ def test_serve_with_workers_refuses_a_missing_policy_before_starting_any(tmp_pat
     argv = ["serve", "--workers", "2", "--policy", str(missing), "--listen", loopback_endpoint()]
     assert cli_main(argv) == 2
     assert f"SAC policy checkpoint not found: {missing}" in capsys.readouterr().err
+
+
+# -- batching under load -------------------------------------------------------------------
+
+
+class _CostmapWithArrivals(CostmapStage):
+    """The real costmap stage; while it prepares the first tick, `arrive` runs (the other
+    robots' ticks reaching the worker meanwhile, as under load)."""
+
+    def __init__(self, arrive, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.arrive = arrive
+
+    def update(self, scan, odom):
+        arrive, self.arrive = self.arrive, None
+        if arrive is not None:
+            arrive()
+        return super().update(scan, odom)
+
+
+@pytest.mark.parametrize(("budget_ms", "batches"), [(50.0, 1), (0.0, 2)])
+def test_ticks_arriving_while_a_batch_is_prepared_share_its_forward_pass(budget_ms, batches):
+    robots = ["b1", "b2", "b3"]
+    endpoint = loopback_endpoint()
+    settings = EdgeSettings(
+        zenoh=ZenohSettings(mode="client", listen=[], connect=[endpoint]),
+        instance="wg",
+        planner="sp",
+        extra_planners=[],
+        gather_budget_ms=budget_ms,
+    )
+    lidar = DEFAULT_ROBOT.lidar
+    scan = lambda rid: lidar.to_laserscan(
+        rid, 1, time.time(), np.full(lidar.beams, np.inf, np.float32)
+    )  # noqa: E731
+    odom = lambda rid: Odometry(robot_id=rid, seq=1, stamp=time.time(), x=0, y=0, yaw=0, v=0, w=0)  # noqa: E731
+    with ExitStack() as stack:
+        stack.enter_context(_router(endpoint))
+        robot = stack.enter_context(open_session_retrying(settings.zenoh, timeout_s=WAIT_S))
+        put = lambda rid, topic, message: robot.put(keys.robot_key(rid, topic), encode(message))  # noqa: E731
+        commands: list[str] = []
+        for rid in robots:
+            stack.callback(robot.liveliness().declare_token(keys.robot_alive_key(rid)).undeclare)
+            robot.declare_subscriber(
+                keys.robot_key(rid, keys.Topic.CMD_VEL),
+                lambda sample: commands.append(decode(sample.payload, VelocityCommand).robot_id),
+            )
+        worker: PipelineWorker
+
+        def the_others_arrive() -> None:
+            for rid in robots[1:]:
+                put(rid, keys.Topic.ODOM, odom(rid))
+                put(rid, keys.Topic.SCAN, scan(rid))
+            assert wait_for(lambda: len(worker._ticks) == 2, WAIT_S)
+
+        stages = make_stages(settings, SERVICE_NAMES)
+        costmap = _CostmapWithArrivals(the_others_arrive, params=settings.costmap)
+        session = stack.enter_context(open_session(settings.zenoh))
+        worker = PipelineWorker(session, costmap, stages["waypoint"], stages["inference"], settings)
+        stack.callback(worker.start().close)
+        for rid in robots:
+            goal = Goal(robot_id=rid, stamp=time.time(), x=2.0, y=0.0, goal_id=1)
+            assert wait_for(
+                lambda g=goal: (
+                    put(g.robot_id, keys.Topic.GOAL, g)
+                    or (worker.is_alive(g.robot_id) and g.robot_id in worker._goals)
+                ),
+                WAIT_S,
+            )
+        put(robots[0], keys.Topic.ODOM, odom(robots[0]))
+        put(robots[0], keys.Topic.SCAN, scan(robots[0]))
+        assert wait_for(lambda: len(commands) == 3, WAIT_S)
+        assert sorted(commands) == robots and commands[0] == robots[0]
+        assert worker.counters.snapshot()["batches"] == batches
