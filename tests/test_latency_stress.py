@@ -1,38 +1,30 @@
-"""Latency stress: real edge services behind a delaying, lossy Zenoh relay, and an overloaded edge.
+"""Latency stress: real edge services behind the impaired link (sacplanner.link), and an
+overloaded edge.
 
-The edge serves under the key prefix "edge" while the robot agent speaks the default "sacp"
-and connects to a relay instead of the edge. The relay is a Zenoh session that mirrors the
-robot's liveliness token and topics from "sacp" to "edge", and the edge's commands and
-inference token back; each command is held for a delay (plus jitter) or dropped with a given
-probability. Edge and agent run unchanged: only the link between them is made worse.
+The robot agent connects to an `ImpairedLink` in front of the edge instead of the edge
+itself; edge and agent run unchanged, only the TCP link between them is made worse: both
+directions delayed, lossy (retransmitted), or cut off for a while.
 """
 
 from __future__ import annotations
 
-import heapq
-import itertools
-import queue
-import threading
 import time
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 
-import numpy as np
 import pytest
 import zenoh
 from edgeutil import edge_in_thread
 from netutil import loopback_endpoint
 
-from common import keys
-from common.codec import decode
 from common.config import AgentZenohSettings, ZenohSettings
-from common.keys import Topic
-from common.messages import Status, VelocityCommand
-from common.transport import open_session, open_session_retrying, wait_until
-from robot_agent.agent import AgentSettings, RobotAgent
+from common.messages import VelocityCommand
+from common.transport import open_session, wait_until
+from robot_agent.agent import STOPPED_STATES, AgentSettings, RobotAgent
 from robot_agent.watchdog import LatencyWatchdog
-from services.base import COMMAND_QOS
+from sacplanner.link.impairment import Impairment
+from sacplanner.link.proxy import ImpairedLink, parse_address
 from services.costmap.stage import CostmapStage
 from services.edge import EdgeSettings, close_services, start_services
 from services.inference.planners.base import LocalPlanner, PlannerInput, PlannerOutput
@@ -40,141 +32,32 @@ from services.inference.stage import InferenceStage
 from services.waypoint.stage import WaypointStage
 from sim.driver import SimRobot, SimWorld
 
-pytestmark = [pytest.mark.timeout(20), pytest.mark.xdist_group("latency_stress")]  # one edge
+pytestmark = [pytest.mark.timeout(30), pytest.mark.xdist_group("latency_stress")]  # one edge
 
 WAIT_S = 8.0
-EDGE_PREFIX = "edge"
-ROBOT_PREFIX = keys.DEFAULT_PREFIX  # what the agent always uses
-UPLINK_TOPICS = (Topic.ODOM, Topic.SCAN, Topic.GOAL, Topic.PLANNER, Topic.STATUS)
-MAX_AGE = AgentSettings().max_command_age
+SETTINGS = AgentSettings()
+MAX_AGE = SETTINGS.max_command_age
+# A command stops applying command_timeout after it came; the stop takes a control period to
+# start and brakes from at most v_max at dec_v.
+STOP_BOUND_S = (
+    SETTINGS.command_timeout
+    + 1.0 / SETTINGS.control_hz
+    + SETTINGS.robot.limits.v_max / SETTINGS.robot.limits.dec_v
+)
 
 
 @pytest.fixture(scope="module")
 def edge() -> Iterator[str]:
-    """An edge (sp planner, no map) serving under the "edge" prefix; its endpoint."""
+    """An edge (sp planner, no map); its endpoint."""
     endpoint = loopback_endpoint()
     settings = EdgeSettings(
         zenoh=ZenohSettings(listen=[endpoint]),
         instance="stress",
         planner="sp",
         extra_planners=[],
-        key_prefix=EDGE_PREFIX,
     )
     with edge_in_thread(settings, wait_s=WAIT_S):
         yield endpoint
-
-
-def _swap_prefix(key: str, old: str, new: str) -> str:
-    assert key.startswith(old + "/"), key
-    return new + key[len(old) :]
-
-
-@dataclass(frozen=True)
-class Impairment:
-    """What the relay does to each command: hold it delay_s + U(0, jitter_s), or lose it."""
-
-    delay_s: float = 0.0
-    jitter_s: float = 0.0
-    loss: float = 0.0
-
-
-class DelayLine:
-    """Puts each (key, payload) on the session once its due time has come, from one thread."""
-
-    def __init__(self, session: zenoh.Session):
-        self._session = session
-        self._due: list[tuple[float, int, str, bytes]] = []
-        self._order = itertools.count()  # ties keep arrival order
-        self._changed = threading.Condition()
-        self._closed = False
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def push(self, due: float, key: str, payload: bytes) -> None:
-        with self._changed:
-            heapq.heappush(self._due, (due, next(self._order), key, payload))
-            self._changed.notify()
-
-    def _run(self) -> None:
-        while True:
-            with self._changed:
-                while not self._closed and (not self._due or self._due[0][0] > time.monotonic()):
-                    timeout = self._due[0][0] - time.monotonic() if self._due else None
-                    self._changed.wait(timeout)
-                if self._closed:
-                    return
-                _, _, key, payload = heapq.heappop(self._due)
-            self._session.put(
-                key,
-                payload,
-                priority=COMMAND_QOS.priority,
-                express=COMMAND_QOS.express,
-                congestion_control=COMMAND_QOS.congestion_control,
-            )
-
-    def close(self) -> None:
-        with self._changed:
-            self._closed = True
-            self._changed.notify()
-        self._thread.join(WAIT_S)
-
-
-class ImpairedRelay:
-    """A Zenoh peer between robots ("sacp", they connect to `endpoint`) and the edge ("edge")."""
-
-    def __init__(self, edge_endpoint: str, impairment: Impairment, seed: int = 0):
-        self.endpoint = loopback_endpoint()
-        self.impairment = impairment
-        self.forwarded = 0
-        self.lost = 0
-        self._rng = np.random.default_rng(seed)
-        self._tokens: dict[str, zenoh.LivelinessToken] = {}
-        self._exit = ExitStack()
-        settings = ZenohSettings(listen=[self.endpoint], connect=[edge_endpoint])
-        self.session = self._exit.enter_context(open_session_retrying(settings, timeout_s=WAIT_S))
-        self._delay_line = DelayLine(self.session)
-        self._exit.callback(self._delay_line.close)
-        s = self.session
-        for topic in UPLINK_TOPICS:
-            s.declare_subscriber(keys.robot_wildcard(topic), self._uplink)
-        s.declare_subscriber(keys.robot_wildcard(Topic.CMD_VEL, prefix=EDGE_PREFIX), self._downlink)
-        # Tokens both ways: the edge serves only robots it sees alive, the agent moves only
-        # while it sees an inference service.
-        for wildcard, old, new in (
-            (keys.robot_alive_wildcard(), ROBOT_PREFIX, EDGE_PREFIX),
-            (
-                keys.service_alive_wildcard("inference", prefix=EDGE_PREFIX),
-                EDGE_PREFIX,
-                ROBOT_PREFIX,
-            ),
-        ):
-            s.liveliness().declare_subscriber(
-                wildcard, lambda sample, o=old, n=new: self._mirror(sample, o, n), history=True
-            )
-
-    def _uplink(self, sample: zenoh.Sample) -> None:
-        key = _swap_prefix(str(sample.key_expr), ROBOT_PREFIX, EDGE_PREFIX)
-        self.session.put(key, sample.payload, priority=sample.priority, express=True)
-
-    def _downlink(self, sample: zenoh.Sample) -> None:
-        imp = self.impairment
-        if self._rng.random() < imp.loss:
-            self.lost += 1
-            return
-        self.forwarded += 1
-        due = time.monotonic() + imp.delay_s + self._rng.uniform(0.0, imp.jitter_s)
-        key = _swap_prefix(str(sample.key_expr), EDGE_PREFIX, ROBOT_PREFIX)
-        self._delay_line.push(due, key, sample.payload.to_bytes())
-
-    def _mirror(self, sample: zenoh.Sample, old: str, new: str) -> None:
-        key = _swap_prefix(str(sample.key_expr), old, new)
-        if sample.kind == zenoh.SampleKind.PUT:
-            self._tokens[key] = self.session.liveliness().declare_token(key)
-        elif (token := self._tokens.pop(key, None)) is not None:
-            token.undeclare()
-
-    def close(self) -> None:
-        self._exit.close()
 
 
 class RecordingWatchdog(LatencyWatchdog):
@@ -199,85 +82,85 @@ def _agent(robot: SimRobot, endpoint: str) -> tuple[RobotAgent, RecordingWatchdo
 
 
 @dataclass
-class RelayedRobot:
+class LinkedRobot:
     robot: SimRobot
     agent: RobotAgent
     watchdog: RecordingWatchdog
-    relay: ImpairedRelay
-    statuses: queue.Queue[Status]  # as the edge side receives them, through the relay
+    link: ImpairedLink
 
     def advanced(self, metres: float, x0: float) -> bool:
         return self.robot.pose[0] >= x0 + metres
 
 
 @contextmanager
-def relayed_robot(edge_endpoint: str, impairment: Impairment) -> Iterator[RelayedRobot]:
-    """Robot r1 alone in the open room, its agent talking to the edge through a relay."""
+def linked_robot(edge_endpoint: str, uplink: Impairment, downlink: Impairment):
+    """Robot r1 alone in the open room, its agent talking to the edge through the link."""
     with ExitStack() as stack:
-        relay = ImpairedRelay(edge_endpoint, impairment)
-        stack.callback(relay.close)
-        statuses: queue.Queue[Status] = queue.Queue()
-        relay.session.declare_subscriber(
-            keys.robot_key("r1", Topic.STATUS, prefix=EDGE_PREFIX),
-            lambda sample: statuses.put(decode(sample.payload, Status)),
-        )
+        link = stack.enter_context(ImpairedLink(parse_address(edge_endpoint), uplink, downlink))
         world = stack.enter_context(SimWorld.from_scenario("open", robots=1))
-        agent, watchdog = _agent(world.robot("r1"), relay.endpoint)
+        agent, watchdog = _agent(world.robot("r1"), link.endpoint)
         stack.enter_context(agent)
-        yield RelayedRobot(world.robot("r1"), agent, watchdog, relay, statuses)
-
-
-def _reported(statuses: queue.Queue[Status], state: str) -> bool:
-    deadline = time.monotonic() + WAIT_S
-    while time.monotonic() < deadline:
-        try:
-            if statuses.get(timeout=0.1).state == state:
-                return True
-        except queue.Empty:
-            pass
-    return False
+        yield LinkedRobot(world.robot("r1"), agent, watchdog, link)
 
 
 def test_a_delay_within_the_command_age_keeps_the_robot_driving(edge):
-    delay = 0.04
-    with relayed_robot(edge, Impairment(delay_s=delay, jitter_s=0.02)) as rig:
+    delay = Impairment(delay_s=0.02, jitter_s=0.01)  # each way: 20..60 ms a round trip
+    with linked_robot(edge, delay, delay) as rig:
         x0 = rig.robot.pose[0]
         assert wait_until(
             lambda: rig.advanced(0.3, x0) and rig.agent.metrics.accepted >= 10,
             time.monotonic() + WAIT_S,
         )
-        assert _reported(rig.statuses, "driving")
+        assert rig.agent.state == "driving"
     m = rig.agent.metrics
-    assert min(m.latencies) >= delay  # every command really came through the delay
+    assert min(m.latencies) >= 0.02  # every command really came through the link, both ways
     assert max(rig.watchdog.accepted_ages) <= MAX_AGE
     assert m.dropped_stale <= m.accepted // 4  # a busy machine may push a few past the limit
+    assert rig.link.stats()["connections"] >= 1
 
 
 def test_a_delay_beyond_the_command_age_never_moves_the_robot(edge):
-    delay = 2 * MAX_AGE
-    with relayed_robot(edge, Impairment(delay_s=delay)) as rig:
+    delay = Impairment(delay_s=MAX_AGE)  # each way: twice the age limit a round trip
+    with linked_robot(edge, delay, delay) as rig:
         assert wait_until(lambda: rig.agent.metrics.dropped_stale >= 5, time.monotonic() + WAIT_S)
-        assert _reported(rig.statuses, "stopped_stale")
         assert rig.agent.state == "stopped_stale"
     m = rig.agent.metrics
     assert m.accepted == 0 and rig.watchdog.accepted_ages == []
-    assert min(m.latencies) >= delay
+    assert min(m.latencies) >= 2 * MAX_AGE
     trajectory = rig.robot.trajectory()
     assert trajectory and all(p.v == 0.0 and p.w == 0.0 for p in trajectory)  # from the start
 
 
-def test_losing_a_third_of_the_commands_slows_the_robot_but_it_keeps_going(edge):
-    with relayed_robot(edge, Impairment(loss=0.3)) as rig:
+def test_lost_and_retransmitted_commands_come_too_late_but_the_robot_keeps_going(edge):
+    # A lost command comes a 0.2 s retransmission timeout late: stale, dropped; the robot
+    # brakes until the next fresh one.
+    lossy = Impairment(loss=0.3)
+    with linked_robot(edge, Impairment(), lossy) as rig:
         x0 = rig.robot.pose[0]
-        relay = rig.relay
-        assert wait_until(lambda: relay.forwarded + relay.lost >= 25, time.monotonic() + WAIT_S)
+        assert wait_until(lambda: rig.agent.metrics.dropped_stale >= 3, time.monotonic() + WAIT_S)
         assert wait_until(lambda: rig.advanced(0.3, x0), time.monotonic() + WAIT_S)
-    relay = rig.relay
-    assert 0.15 <= relay.lost / (relay.forwarded + relay.lost) <= 0.45
+    assert rig.link.stats()["downlink"]["retransmissions"] >= 3
     states = [p.state for p in rig.robot.trajectory()]
-    first_stop = states.index("stopped_timeout")  # a lost command outlives command_timeout...
-    assert "driving" in states[first_stop:]  # ...and the next fresh one resumes the drive
+    first_stop = next(k for k, state in enumerate(states) if state in STOPPED_STATES)
+    assert "driving" in states[first_stop:]  # the next fresh command resumes the drive
     assert rig.watchdog.accepted_ages and max(rig.watchdog.accepted_ages) <= MAX_AGE
+
+
+def test_through_a_partition_the_robot_stops_within_the_watchdog_bound_and_resumes(edge):
+    cut = Impairment(partition_s=1.0, partition_every_s=4.0)  # down 3-4 s, 7-8 s, ...
+    with linked_robot(edge, cut, cut) as rig:
+        link = rig.link
+        assert wait_until(lambda: link.now() > 4.8, link.started_at + WAIT_S)
+    down, up = link.started_at + 3.0, link.started_at + 4.0
+    points = rig.robot.trajectory()
+    before = [p for p in points if down - 0.6 <= p.t < down]
+    assert before and all(p.state == "driving" for p in before)  # it drove into the outage
+    stopped = [p for p in points if down + STOP_BOUND_S <= p.t < up]
+    assert stopped and all(p.state in STOPPED_STATES and p.v == 0.0 for p in stopped)
+    assert any(p.state == "driving" and p.v > 0 for p in points if p.t >= up)  # resumed
+    assert max(rig.watchdog.accepted_ages) <= MAX_AGE  # nothing the outage held was applied
+    x_at_stop = next(p.x for p in stopped)
+    assert rig.robot.pose[0] > x_at_stop + 0.05  # and drove on
 
 
 # -- an overloaded edge --------------------------------------------------------------------------
