@@ -1,22 +1,32 @@
 #!/usr/bin/env bash
-# Credentials and access control for the secure Zenoh router (deploy/zenoh/router-secure.json5).
+# Credentials and access control for the secure Zenoh router with user/password login over TLS
+# (deploy/zenoh/router-secure.json5): the option for clients that cannot hold a certificate
+# of their own. Mutual TLS (make-certs.sh, router-mtls.json5) is the recommended mode.
 #
-# Usage: make-credentials.sh [-o DIR] [-d DICTIONARY_PATH] N | ROBOT_ID...
+# Usage: make-credentials.sh [-o DIR] [-d DICTIONARY_PATH] [-p PREFIX] [-m MOUNT] N | ROBOT_ID...
 #
 #   N            robots r1..rN            ROBOT_ID...  explicit robot ids (e.g. r1 r2 forklift-7)
 #   -o DIR       where to write (default: this script's folder, deploy/zenoh)
 #   -d PATH      the dictionary_file path written into router-secure.json5, as the router
 #                sees it (default /etc/zenoh/credentials.txt, the router container's mount)
+#   -p PREFIX    the deployment's key prefix (default: $SACP_KEY_PREFIX, else sacp)
+#   -m MOUNT     the folder the router and the clients find DIR/tls/ files in (default
+#                /etc/sacplanner/tls, the compose mounts)
+#
+# Needs DIR/tls/ca.crt and the router's certificate, DIR/tls/router.crt and .key: run
+# make-certs.sh first. The links are TLS (the router proves itself with its certificate);
+# the clients prove themselves with their password.
 #
 # Writes, in DIR:
 #   credentials.txt        user:password, one a line (mode 0600): every robot, the services
 #                          (costmap, waypoint, inference, worker: the pipeline workers of the
 #                          compose profile `workers`), ops (operators' tools), router (a
-#                          second router of a mesh) and sim (the simulated fleet, ids sim-*)
+#                          second router of a mesh, and the router's own healthcheck) and sim
+#                          (the simulated fleet, ids sim-*)
 #   clients/USER.json5     a client config per user with its credentials (folder 0700, files
 #                          0644 so a container's non-root user can read its bind-mounted file)
-#   router-secure.json5    the router config: user/password authentication + access control
-#                          (default deny) for exactly these robots
+#   router-secure.json5    the router config: TLS, user/password authentication and access
+#                          control (default deny) for exactly these robots
 #
 # Users already in DIR/credentials.txt keep their password, so adding a robot does not
 # re-key the fleet; robots left off the command line are dropped. Zenoh 1.10 reads access
@@ -25,17 +35,21 @@ set -euo pipefail
 set -f # no globbing: key expressions are full of *
 
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+# shellcheck source=acl.sh
+. "$here/acl.sh"
 out="$here"
 dictionary="/etc/zenoh/credentials.txt"
-SERVICES=(costmap waypoint inference worker)
-RESERVED=(costmap waypoint inference worker ops router sim robots services health)
+prefix="${SACP_KEY_PREFIX:-sacp}"
+mount="/etc/sacplanner/tls"
 
-usage() { sed -n '4,12p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//' >&2; exit 2; }
+usage() { sed -n '6,14p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//' >&2; exit 2; }
 
-while getopts "o:d:h" opt; do
+while getopts "o:d:p:m:h" opt; do
   case "$opt" in
     o) out="$OPTARG" ;;
     d) dictionary="$OPTARG" ;;
+    p) prefix="$OPTARG" ;;
+    m) mount="$OPTARG" ;;
     *) usage ;;
   esac
 done
@@ -49,18 +63,14 @@ if [ $# -eq 1 ] && [[ "$1" =~ ^[0-9]+$ ]]; then
 else
   robots=("$@")
 fi
-for id in "${robots[@]}"; do
-  # The robot id is a Zenoh key chunk (common/keys.py ROBOT_ID_PATTERN) and a username.
-  [[ "$id" =~ ^[A-Za-z0-9_-]{1,64}$ ]] || { echo "error: invalid robot id '$id'" >&2; exit 2; }
-  for name in "${RESERVED[@]}"; do
-    [ "$id" != "$name" ] || { echo "error: '$id' is reserved for a service user" >&2; exit 2; }
-  done
-  [[ "$id" != sim-* ]] || { echo "error: ids sim-* belong to the sim user" >&2; exit 2; }
+acl_check_robot_ids "${robots[@]}"
+acl_check_prefix "$prefix"
+for file in ca.crt router.crt router.key; do
+  [ -f "$out/tls/$file" ] || {
+    echo "error: $out/tls/$file is missing: run make-certs.sh first (the links are TLS)" >&2
+    exit 2
+  }
 done
-if [ "$(printf '%s\n' "${robots[@]}" | sort | uniq -d)" != "" ]; then
-  echo "error: duplicate robot id" >&2
-  exit 2
-fi
 
 mkdir -p "$out"
 umask 077
@@ -74,7 +84,7 @@ if [ -f "$out/credentials.txt" ]; then
 fi
 new_password() { head -c 24 /dev/urandom | base64 | tr '+/' '-_' | tr -d '=\n'; }
 
-users=("${robots[@]}" "${SERVICES[@]}" ops router sim)
+users=("${robots[@]}" "${ACL_SERVICES[@]}" ops router sim)
 tmp="$(mktemp "$out/.credentials.XXXXXX")"
 for user in "${users[@]}"; do
   [ -n "${password[$user]:-}" ] || password["$user"]="$(new_password)"
@@ -88,163 +98,54 @@ mkdir -p "$out/clients"
 chmod 700 "$out/clients"
 rm -f "$out"/clients/*.json5
 for user in "${users[@]}"; do
-  [ "$user" != "router" ] || continue
   cat >"$out/clients/$user.json5" <<EOF
 // Zenoh client config of user "$user" (generated by make-credentials.sh). Keep it secret.
 // The endpoint comes from SACP_ZENOH__CONNECT / --connect, which override this file.
 {
   mode: "client",
   connect: {
-    endpoints: ["tcp/router:7447"],
+    endpoints: ["tls/router:7447"],
     timeout_ms: 10000,
     retry: { period_init_ms: 500, period_max_ms: 4000, period_increase_factor: 2 },
   },
   scouting: { multicast: { enabled: false } },
-  transport: { auth: { usrpwd: { user: "$user", password: "${password[$user]}" } } },
+  transport: {
+    link: { tls: { root_ca_certificate: "$mount/ca.crt" } },
+    auth: { usrpwd: { user: "$user", password: "${password[$user]}" } },
+  },
 }
 EOF
   chmod 644 "$out/clients/$user.json5"
 done
 
 # --- router config ----------------------------------------------------------------------------
-# Rules are checked at the router, on each client's link: "ingress" is what a client sends,
-# "egress" what the router delivers to it. A rule's key expression must INCLUDE the message's.
-json_list() { local sep="" s; printf '['; for s in "$@"; do printf '%s"%s"' "$sep" "$s"; sep=", "; done; printf ']'; }
-rule() { # id flows-csv messages-csv key...
-  local id="$1" flows="$2" messages="$3"
-  shift 3
-  # shellcheck disable=SC2086  # the csv lists split on purpose (globbing is off)
-  printf '      { id: "%s", permission: "allow", flows: %s, messages: %s,\n        key_exprs: %s },\n' \
-    "$id" "$(json_list ${flows//,/ })" "$(json_list ${messages//,/ })" "$(json_list "$@")"
-}
-robot_topics() { local r="$1"; echo "sacp/robot/$r/scan sacp/robot/$r/odom sacp/robot/$r/status sacp/robot/$r/goal sacp/robot/$r/planner sacp/robot/$r/cancel"; }
-robot_rules() { # rule-prefix robot-key-chunk
-  local p="$1" r="$2"
-  # shellcheck disable=SC2046
-  rule "$p-publish" ingress put $(robot_topics "$r")
-  rule "$p-token" ingress liveliness_token "sacp/alive/robot/$r"
-  rule "$p-command-subscribe" ingress declare_subscriber "sacp/robot/$r/cmd_vel" "sacp/robot/$r/refusal" \
-    "sacp/robot/$r/goal_result" "sacp/robot/$r/cancel"
-  rule "$p-command-receive" egress put "sacp/robot/$r/cmd_vel" "sacp/robot/$r/refusal" \
-    "sacp/robot/$r/goal_result" "sacp/robot/$r/cancel"
-}
-service_rules() { # name "subscribed topics" "published topics"
-  local s="$1" sub=() pub=() t
-  for t in $2; do sub+=("sacp/robot/*/$t"); done
-  for t in $3; do pub+=("sacp/robot/*/$t"); done
-  rule "$s-subscribe" ingress declare_subscriber "${sub[@]}"
-  rule "$s-receive" egress put "${sub[@]}"
-  rule "$s-publish" ingress put "${pub[@]}"
-  rule "$s-see-subscribers" egress declare_subscriber "${pub[@]}"
-  rule "$s-token" ingress liveliness_token "sacp/alive/service/$s/*"
-  rule "$s-health-queryable" ingress declare_queryable "sacp/service/$s/*/health"
-  rule "$s-health-answer" ingress reply "sacp/service/$s/*/health"
-}
-
 {
   cat <<EOF
-// Secure Zenoh router of SACPlanner Edge: user/password authentication + access control.
-// GENERATED by make-credentials.sh for robots: ${robots[*]}. Regenerate it (with
-// credentials.txt) to add or remove a robot, then restart the router.
+// Secure Zenoh router of SACPlanner Edge: TLS, user/password authentication, access control.
+// GENERATED by make-credentials.sh for robots: ${robots[*]} (key prefix $prefix).
+// Regenerate it (with credentials.txt) to add or remove a robot, then restart the router.
 //
 // Users: each robot (its id), costmap, waypoint, inference, worker, ops (operators' tools:
 // health, goals, monitoring), router (another router of a mesh) and sim (simulated robots
-// sacp/robot/sim-*). A client without valid credentials cannot open a session at all.
+// $prefix/robot/sim-*). A client without valid credentials cannot open a session at all.
 // Everything not allowed below is denied.
 {
   mode: "router",
-  listen: { endpoints: ["tcp/0.0.0.0:7447"] },
+  listen: { endpoints: ["tls/0.0.0.0:7447"] },
   scouting: { multicast: { enabled: false } },
-  transport: { auth: { usrpwd: { dictionary_file: "$dictionary" } } },
-  access_control: {
-    enabled: true,
-    default_permission: "deny",
-    rules: [
-      // Robot rN: put its own sensor topics, hold its own liveliness token, receive only
-      // its own velocity commands.
-EOF
-  for r in "${robots[@]}"; do robot_rules "$r" "$r"; done
-  echo '      // Simulated robots (user sim): any robot id sim-*, nothing else.'
-  robot_rules sim 'sim-$*'
-  cat <<EOF
-      // Every robot: learn that its topics have subscribers (a client sends a publication only
-      // after the router delivered a matching subscriber declaration, and the services
-      // subscribe with wildcards), and watch the services' liveliness tokens.
-EOF
-  rule robots-see-subscribers egress declare_subscriber \
-    "sacp/robot/*/scan" "sacp/robot/*/odom" "sacp/robot/*/status" "sacp/robot/*/goal" \
-    "sacp/robot/*/planner" "sacp/robot/*/cancel"
-  rule robots-watch-services ingress declare_liveliness_subscriber,liveliness_query \
-    "sacp/alive/service/**"
-  rule robots-see-services egress liveliness_token "sacp/alive/service/**"
-  echo '      // Services: subscribe to what their stage reads, publish what it writes.'
-  service_rules costmap "scan odom" costmap
-  service_rules waypoint "goal cancel costmap odom" "waypoint goal_result"
-  service_rules inference "costmap waypoint planner" cmd_vel
-  echo '      // Pipeline workers: the three stages of a robot in one process; they share the'
-  echo '      // robots by watching the liveliness tokens of the workers.'
-  service_rules worker "scan odom goal cancel planner" "cmd_vel refusal goal_result"
-  rule worker-watch-workers ingress declare_liveliness_subscriber,liveliness_query \
-    "sacp/alive/service/worker/*"
-  rule worker-see-workers egress liveliness_token "sacp/alive/service/worker/*"
-  cat <<EOF
-      // Every service: serve robots that hold a liveliness token, answer health queries.
-EOF
-  rule services-watch-robots ingress declare_liveliness_subscriber,liveliness_query \
-    "sacp/alive/robot/*"
-  rule services-see-robots egress liveliness_token "sacp/alive/robot/*"
-  rule services-health-queries egress query "sacp/service/*/*/health"
-  echo '      // Health checkers (the services'"'"' own Docker healthchecks, ops): ask every service.'
-  rule health-ask ingress query "sacp/service/*/*/health"
-  rule health-replies egress reply "sacp/service/*/*/health"
-  echo '      // ops: watch every robot topic and liveliness token, send and cancel goals.'
-  rule ops-subscribe ingress declare_subscriber "sacp/robot/**"
-  rule ops-receive egress put "sacp/robot/**"
-  rule ops-goal ingress put "sacp/robot/*/goal" "sacp/robot/*/cancel"
-  rule ops-see-goal-subscribers egress declare_subscriber "sacp/robot/*/goal" "sacp/robot/*/cancel"
-  rule ops-watch ingress declare_liveliness_subscriber,liveliness_query "sacp/alive/**"
-  rule ops-see-tokens egress liveliness_token "sacp/alive/**"
-  echo '      // router: another router of the mesh relays everything of the deployment.'
-  rule mesh ingress,egress put,delete,declare_subscriber,query,declare_queryable,reply,liveliness_token,declare_liveliness_subscriber,liveliness_query \
-    "sacp/**"
-  cat <<EOF
-    ],
-    subjects: [
-EOF
-  for r in "${robots[@]}"; do printf '      { id: "%s", usernames: ["%s"] },\n' "$r" "$r"; done
-  for u in sim "${SERVICES[@]}" ops router; do printf '      { id: "%s", usernames: ["%s"] },\n' "$u" "$u"; done
-  printf '      { id: "robots", usernames: %s },\n' "$(json_list "${robots[@]}" sim)"
-  printf '      { id: "services", usernames: %s },\n' "$(json_list "${SERVICES[@]}")"
-  printf '      { id: "health", usernames: %s },\n' "$(json_list "${SERVICES[@]}" ops)"
-  cat <<EOF
-    ],
-    policies: [
-EOF
-  for r in "${robots[@]}" sim; do
-    printf '      { id: "%s", subjects: ["%s"], rules: %s },\n' "$r" "$r" \
-      "$(json_list "$r-publish" "$r-token" "$r-command-subscribe" "$r-command-receive")"
-  done
-  printf '      { id: "robots", subjects: ["robots"], rules: %s },\n' \
-    "$(json_list robots-see-subscribers robots-watch-services robots-see-services)"
-  for s in "${SERVICES[@]}"; do
-    extra=()
-    [ "$s" != worker ] || extra=(worker-watch-workers worker-see-workers)
-    printf '      { id: "%s", subjects: ["%s"], rules: %s },\n' "$s" "$s" \
-      "$(json_list "$s-subscribe" "$s-receive" "$s-publish" "$s-see-subscribers" "$s-token" \
-        "$s-health-queryable" "$s-health-answer" "${extra[@]}")"
-  done
-  printf '      { id: "services", subjects: ["services"], rules: %s },\n' \
-    "$(json_list services-watch-robots services-see-robots services-health-queries)"
-  printf '      { id: "health", subjects: ["health"], rules: %s },\n' \
-    "$(json_list health-ask health-replies)"
-  printf '      { id: "ops", subjects: ["ops"], rules: %s },\n' \
-    "$(json_list ops-subscribe ops-receive ops-goal ops-see-goal-subscribers ops-watch ops-see-tokens)"
-  printf '      { id: "router", subjects: ["router"], rules: ["mesh"] },\n'
-  cat <<EOF
-    ],
+  transport: {
+    link: {
+      tls: {
+        root_ca_certificate: "$mount/ca.crt",
+        listen_certificate: "$mount/router.crt",
+        listen_private_key: "$mount/router.key",
+      },
+    },
+    auth: { usrpwd: { dictionary_file: "$dictionary" } },
   },
-}
 EOF
+  acl_print usernames "$prefix" "${robots[@]}"
+  echo "}"
 } >"$out/.router-secure.json5.tmp"
 chmod 644 "$out/.router-secure.json5.tmp"
 mv "$out/.router-secure.json5.tmp" "$out/router-secure.json5"
