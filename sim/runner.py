@@ -10,6 +10,12 @@ still reach its goal; a collision with the map itself aborts the run.
 With a ``shield`` the robot agent's on-board safety shield filters every command
 against the tick's raw scan before it is driven, as on the deployed robot; without
 one the planner drives alone (the paper's experiment).
+
+With ``recoveries`` the edge's goal supervisor follows the goal as deployed
+(services.goal_outcome): progress checked against the shield's verdicts, recoveries in
+order while stuck (the robot-side motions run by the robot agent's own
+``robot_agent.recovery.RecoveryMotion``, through the shield), and a goal it aborts ends
+the run (``aborted = "goal_aborted"``, the reason in ``goal_reason``).
 """
 
 from __future__ import annotations
@@ -23,10 +29,13 @@ import numpy as np
 from common.costmap import CostmapParams
 from common.grid import OCCUPIED_THRESHOLD
 from common.gridpath import path_length
-from common.messages import Goal, LaserScan, Odometry
+from common.messages import RECOVERY_PLANNER_PREFIX, Goal, LaserScan, Odometry, ShieldVerdict
 from common.robot import CONTROL_PERIOD_S, DriveLimits, LidarParams
+from robot_agent.recovery import RecoveryMotion, RecoveryMotionParams
 from services.costmap.stage import CostmapStage
+from services.goal_outcome import GoalParams, GoalSupervisor, review_goal
 from services.inference.planners.base import LocalPlanner
+from services.inference.registry import make_planner
 from services.inference.stage import InferenceStage
 from services.waypoint.stage import WaypointStage
 from sim import core as sim_core
@@ -72,11 +81,13 @@ class RunResult:
     ticks: list[Tick] = field(default_factory=list)
     collisions: list[tuple[float, float, str]] = field(default_factory=list)  # x, y, what
     reached: bool = False
-    aborted: str | None = None  # "map_collision" | "timeout" | None
+    aborted: str | None = None  # "map_collision" | "timeout" | "goal_aborted" | None
     plan_length: float = 0.0
     obstacle_trace: list[tuple[float, float, float]] = field(default_factory=list)  # x, y, r
     unexpected: list[tuple[float, float, float]] = field(default_factory=list)
     shield_ticks: int = 0  # ticks where the shield slowed or stopped the planner's command
+    recoveries: list[str] = field(default_factory=list)  # recoveries run, in order
+    goal_reason: str = ""  # why the goal supervisor aborted the goal
 
     @property
     def time(self) -> float:
@@ -123,6 +134,8 @@ class ClosedLoop:
         pose_jitter: float = 0.05,
         range_noise: float = 0.01,
         shield: CommandFilter | None = None,
+        recoveries: GoalParams | None = None,
+        recovery_motion: RecoveryMotionParams | None = None,
     ):
         self.scenario, self.planner, self.seed = scenario, planner, seed
         self.shield = shield
@@ -133,7 +146,18 @@ class ClosedLoop:
         self.lidar = Lidar(lp)
         self.costmap_stage = CostmapStage(costmap, scenario.map)
         self.waypoint_stage = WaypointStage(scenario.map)
-        self.inference = InferenceStage({planner.name: planner}, planner.name)
+        planners = {planner.name: planner}
+        self.goals: GoalSupervisor | None = None
+        if recoveries is not None:
+            planners.setdefault("sp", make_planner("sp"))  # for the sp_handoff recovery
+            self.goals = GoalSupervisor(
+                recoveries,
+                clear_obstacles=self.costmap_stage.forget,
+                request_replan=self.waypoint_stage.request_replan,
+            )
+        self.inference = InferenceStage(planners, planner.name)
+        self.motion = RecoveryMotion(recovery_motion, self.limits)
+        self._verdict: ShieldVerdict = "clear"  # the shield's on the last tick's command
         self.world: World = scenario.world_factory()
         sx, sy, syaw = scenario.start
         j = pose_jitter
@@ -148,7 +172,17 @@ class ClosedLoop:
         r = self.robot
         ranges = sim_core.scan(self.world, self.lidar, ROBOT_ID, (r.x, r.y, r.yaw), self.rng, occ)
         scan = self.lidar.params.to_laserscan(ROBOT_ID, seq, t, ranges)
-        odom = Odometry(robot_id=ROBOT_ID, seq=seq, stamp=t, x=r.x, y=r.y, yaw=r.yaw, v=r.v, w=r.w)
+        odom = Odometry(
+            robot_id=ROBOT_ID,
+            seq=seq,
+            stamp=t,
+            x=r.x,
+            y=r.y,
+            yaw=r.yaw,
+            v=r.v,
+            w=r.w,
+            shield=self._verdict,
+        )
         return scan, odom
 
     def run(self) -> RunResult:
@@ -169,16 +203,31 @@ class ClosedLoop:
                 if sc.unexpected_static:
                     res.unexpected = add_unexpected(self.world, sc, np.asarray(waypoint.path))
                     occ = self.world.occupancy(exclude_robot=ROBOT_ID)  # the box is there now
+            if self.goals is not None:
+                waypoint, _ = review_goal(
+                    self.goals,
+                    self.waypoint_stage,
+                    waypoint,
+                    (odom.x, odom.y),
+                    odom.shield,
+                    self.planner.name,
+                )
+                res.recoveries = self.goals.history(ROBOT_ID)
+                if waypoint.goal_outcome == "aborted":
+                    res.aborted = "goal_aborted"
+                    res.goal_reason = self.goals.snapshot()[ROBOT_ID]["reason"]
+                    break
             if waypoint.goal_reached:
                 res.reached = True
                 break
             cmd = self.inference.plan(costmap, waypoint)
-            v_cmd, w_cmd = cmd.v, cmd.w
+            v_cmd, w_cmd = self._robot_side(cmd.planner, cmd.v, cmd.w, scan)
             if self.shield is not None:
                 # The scan is this tick's, taken where the robot stands: no motion to undo.
                 self.shield.set_scan(scan)
                 v_cmd, w_cmd, state = self.shield.filter(v_cmd, w_cmd)
                 res.shield_ticks += state != "clear"
+                self._verdict = state
             front = self.world.nearest_front_obstacle(
                 self.robot.x,
                 self.robot.y,
@@ -197,6 +246,17 @@ class ClosedLoop:
         if not res.ticks or res.ticks[-1].t < t:
             res.ticks.append(self._tick(t, 0.0, 0.0, math.inf, (math.nan, math.nan)))
         return res
+
+    def _robot_side(self, planner: str, v: float, w: float, scan: LaserScan) -> tuple[float, float]:
+        """The command as the robot agent makes it: a recovery motion when the edge asks for
+        one (robot_agent.recovery), else the edge's own."""
+        pose = (self.robot.x, self.robot.y, self.robot.yaw)
+        if planner.startswith(RECOVERY_PLANNER_PREFIX):
+            self.motion.set_scan(scan, pose)
+            return self.motion.command(planner.removeprefix(RECOVERY_PLANNER_PREFIX), pose)
+        self.motion.stop()
+        self.motion.record(pose)
+        return v, w
 
     def _tick(self, t: float, v_cmd: float, w_cmd: float, front: float, waypoint) -> Tick:
         r = self.robot

@@ -6,6 +6,10 @@ agent's safety shield as deployed, under BARN's rules: a collision or the time l
 (100 s) fails the run. A run's score is BARN's, ``success * t_opt / clip(t, 2 t_opt,
 8 t_opt)``, with ``t_opt`` the length of the global plan on the world's map divided by
 this robot's top speed.
+
+As deployed, the edge follows the goal (``--recoveries on``, the default): a robot stuck
+gets the recovery behaviours in order, and a goal the edge aborts ends the run
+(``aborted``); ``recoveries_per_run`` counts the recoveries started.
 """
 
 from __future__ import annotations
@@ -36,8 +40,7 @@ def register(sub) -> None:
         description="Run each BARN world from its start (-2.25, 3.0) to its goal (-2.25, 13.0) "
         "through the closed loop, under BARN's rules (a collision or the time limit fails), and "
         "report per planner the success, collision, timeout and aborted rates, the mean time of "
-        "successful runs and BARN's mean score. Recovery behaviours are not built yet: "
-        "recoveries_per_run is reported as 0.",
+        "successful runs and BARN's mean score, and the recoveries started per run.",
     )
     p.add_argument("--planners", default="sac,dwa,sp", help="comma list of sac, dwa, sp")
     p.add_argument(
@@ -54,6 +57,12 @@ def register(sub) -> None:
         default="on",
         help="the robot agent's safety shield between planner and drive: on (as deployed) or "
         "off (the planner alone)",
+    )
+    p.add_argument(
+        "--recoveries",
+        choices=("on", "off"),
+        default="on",
+        help="the edge's progress checking and recovery behaviours: on (as deployed) or off",
     )
     p.add_argument(
         "--cylinders", type=Path, default=DEFAULT_CYLINDERS, help="the BARN worlds' cylinders file"
@@ -99,8 +108,8 @@ def outcome(result) -> str:
 
 
 def recoveries(result) -> int:
-    """Recovery behaviours a run used: the closed loop has none yet, so none are counted."""
-    return 0
+    """Recovery behaviours started in a run."""
+    return len(result.recoveries)
 
 
 def summarise(rows: list[dict]) -> dict:
@@ -120,6 +129,7 @@ def run(args) -> int:
     from common.robot import DEFAULT_ROBOT
     from robot_agent.shield import SafetyShield
     from sacplanner.benchmarks.common import machine
+    from services.goal_outcome import GoalParams
     from services.inference.registry import make_planner
     from sim.runner import ClosedLoop
     from sim.scenarios.barn import BarnFileMissing, BarnWorlds, barn_score, optimal_path_length
@@ -159,6 +169,7 @@ def run(args) -> int:
             seed=seed,
             max_time=args.time_limit,
             shield=SafetyShield() if shielded else None,
+            recoveries=GoalParams() if args.recoveries == "on" else None,
         ).run()
         what = outcome(result)
         rows.append(
@@ -174,6 +185,7 @@ def run(args) -> int:
                 "distance_m": round(result.distance, 3),
                 "shield_s": round(result.shield_ticks * CONTROL_PERIOD_S, 2),
                 "recoveries": recoveries(result),
+                **({"reason": result.goal_reason} if result.goal_reason else {}),
             }
         )
         if args.figures:
@@ -190,6 +202,7 @@ def run(args) -> int:
             "worlds": worlds,
             "runs_per_world": args.runs,
             "shield": args.shield,
+            "recoveries": args.recoveries,
             "time_limit_s": args.time_limit,
             "v_max": v_max,
             "cylinders": str(barn.path),
