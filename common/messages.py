@@ -249,6 +249,11 @@ class Odometry(Sequenced):
         description="the robot's shield on the commands applied since the previous tick: "
         "the worst of its verdicts (the edge counts a refused command as no progress)",
     )
+    round_trip_s: NonNegative | None = Field(
+        default=None,
+        description="the robot's recent round trip (median age of its latest commands on "
+        "arrival), s; an edge with latency compensation plans from the pose this far ahead",
+    )
 
 
 class Goal(Stamped):
