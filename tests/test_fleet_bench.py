@@ -176,6 +176,8 @@ def test_refused_robots_are_counted_against_workers_that_admit_one_each(recordin
         process.close()
     window = fleet.window(start, end)
     assert window.refused_robots == 4 - served
+    # Each refused scan is answered, with its refusal, well within the second the issue allows.
+    assert len(window.refusals_s) >= 4 - served and np.all(window.refusals_s < 1.0)
     assert sum(n > 0 for n in fleet.answered_per_robot(start, end)) == served
     # The served answered (a loaded machine may drop a late few), the refused not.
     share = window.scans * served / 4

@@ -59,7 +59,7 @@ REQUIRED_SIZE_KEYS = (
     "refused_robots",
     "edge_cpu_cores",
 )
-EXTRA_SIZE_KEYS = ("generator_cpu_cores", "generator_lag_p99_ms", "stage_ms")
+EXTRA_SIZE_KEYS = ("refusal_p99_ms", "generator_cpu_cores", "generator_lag_p99_ms", "stage_ms")
 TOP_KEYS = ("sizes", "capacity_robots_per_core", "floor_p50_ms", "machine")
 
 
@@ -225,6 +225,7 @@ def measure(size: int, args, ticks: list) -> dict[str, Any]:
         "stale_fraction": figures["stale_fraction"],
         "refused_robots": figures["refused_robots"],
         "edge_cpu_cores": round((edge_end - edge_start) / wall, 3),
+        "refusal_p99_ms": figures["refusal_p99_ms"],
         "generator_cpu_cores": round((own_end - own_start) / wall, 3),
         "generator_lag_p99_ms": figures["generator_lag_p99_ms"],
         "stage_ms": figures["stage_ms"],

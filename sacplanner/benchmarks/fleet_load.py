@@ -155,6 +155,7 @@ class WindowFigures:
     answered: int
     round_trips_s: np.ndarray  # first answer of each answered scan
     refused_robots: int
+    refusals_s: np.ndarray  # from each refused scan to its refusal
     lag_s: np.ndarray  # how late each scan left after it was due
     stages_s: dict[str, np.ndarray]  # time in each edge stage, and "edge" (first in, last out)
 
@@ -170,6 +171,7 @@ class WindowFigures:
             if self.round_trips_s.size
             else None,
             "refused_robots": self.refused_robots,
+            "refusal_p99_ms": percentiles_ms(self.refusals_s, (99,), digits=2).get("p99"),
             "generator_lag_p99_ms": lag.get("p99"),
             "stage_ms": {
                 name: percentiles_ms(seconds, (50, 99), digits=2)
@@ -201,7 +203,7 @@ class VirtualFleet:
         self._sent = np.full(shape, np.nan)  # stamp of each scan sent
         self._lag = np.full(shape, np.nan)
         self._rtt = np.full(shape, np.nan)
-        self._refused = np.zeros(shape, dtype=bool)
+        self._refused = np.full(shape, np.nan)  # from scan to refusal, s
         self._traces: list[tuple[int, int, list]] = []
         # (arrival, message type, key, payload) of answers not yet looked at
         self._inbox: deque[tuple[float, type, str, bytes]] = deque()
@@ -329,7 +331,7 @@ class VirtualFleet:
                 index, message = answer
                 seq = message.seq
                 if model is Refusal:
-                    self._refused[index, seq] = True
+                    self._refused[index, seq] = arrival - message.stamp
                 elif math.isnan(self._rtt[index, seq]):
                     self._rtt[index, seq] = arrival - message.stamp
                     self._traces.append((index, seq, message.trace))
@@ -359,6 +361,7 @@ class VirtualFleet:
         self._drain()
         inside = (self._sent >= start) & (self._sent < end)
         answered = inside & ~np.isnan(self._rtt)
+        refused = ~np.isnan(self._refused)
         stages: dict[str, list[float]] = {}
         for index, seq, trace in list(self._traces):
             if not inside[index, seq] or not trace:
@@ -371,7 +374,8 @@ class VirtualFleet:
             scans=int(inside.sum()),
             answered=int(answered.sum()),
             round_trips_s=self._rtt[answered],
-            refused_robots=int((self._refused & inside).any(axis=1).sum()),
+            refused_robots=int((refused & inside).any(axis=1).sum()),
+            refusals_s=self._refused[refused & inside],
             lag_s=self._lag[inside],
             stages_s={name: np.asarray(values) for name, values in stages.items()},
         )
