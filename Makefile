@@ -6,10 +6,11 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test bench lint venv clean
 
-$(STAMP): pyproject.toml requirements-ros2.txt
+$(STAMP): pyproject.toml requirements-ros2.txt $(wildcard deploy/ros2/interfaces/*/*)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[sim,edge,train,dev,ros2]' -r requirements-ros2.txt
+	$(BIN)/python deploy/ros2/build_interfaces.py
 	touch $(STAMP)
 
 venv: $(STAMP)
