@@ -238,6 +238,8 @@ class RobotAgent:
         # Unique across restarts of this agent: the edge replans on a goal_id it has not seen.
         self._goal_id = time.time_ns() // 1_000_000
         self._goal: GoalPose | None = None
+        self._operator_goal: GoalPose | None = None  # a goal an operator sent (sacplanner goal)
+        self._driver_goal_then: GoalPose | None = None  # the driver's goal when it came
         self.recovery = RecoveryMotion(s.recovery, s.robot.limits)
         self._shield_verdict: ShieldVerdict = "clear"  # the worst since the last scan sent
         self._result: GoalResult | None = None  # the edge's latest verdict on the goal
@@ -326,6 +328,9 @@ class RobotAgent:
         )
         self._cancel_sub = session.declare_subscriber(  # an operator's cancel stops us at once
             keys.robot_key(self.robot_id, keys.Topic.CANCEL, prefix=prefix), self._on_cancel
+        )
+        self._operator_goal_sub = session.declare_subscriber(  # an operator's goal replaces ours
+            keys.robot_key(self.robot_id, keys.Topic.GOAL, prefix=prefix), self._on_operator_goal
         )
         self._service_subs = [
             session.liveliness().declare_subscriber(
@@ -664,6 +669,32 @@ class RobotAgent:
             log.info("robot %s: goal %d cancelled on request", self.robot_id, cancel.goal_id)
         self._wake.set()
 
+    def _on_operator_goal(self, sample: zenoh.Sample) -> None:
+        """A goal on our key with a newer goal_id than ours (an operator's: `sacplanner goal`,
+        the dashboard) becomes the goal we follow and re-send; our own re-sends echo here
+        with our id and change nothing."""
+        try:
+            goal = decode(sample.payload, Goal)
+        except MessageError as err:
+            self._reject("malformed", f"malformed goal rejected: {err}")
+            return
+        with self._lock:
+            if goal.robot_id != self.robot_id or goal.goal_id <= self._goal_id:
+                return
+            pose = GoalPose(goal.x, goal.y, goal.yaw, goal.frame_id)
+            self._operator_goal = self._goal = pose
+            self._driver_goal_then = self.driver.goal()
+            self._goal_id = goal.goal_id
+            self._result, self._cancelled = None, None
+        log.info(
+            "robot %s: goal %d from an operator: (%.2f, %.2f)",
+            self.robot_id,
+            goal.goal_id,
+            goal.x,
+            goal.y,
+            extra={"robot_id": self.robot_id, "event": "operator_goal"},
+        )
+
     def _on_goal_result(self, sample: zenoh.Sample) -> None:
         try:
             result = decode(sample.payload, GoalResult)
@@ -690,6 +721,10 @@ class RobotAgent:
 
     def _publish_goal(self, now: float) -> None:
         goal = self.driver.goal()
+        with self._lock:
+            if self._operator_goal is not None and goal != self._driver_goal_then:
+                self._operator_goal = None  # the robot's own side set a goal since: it wins
+            goal = self._operator_goal or goal
         if goal is not None:
             if self._goal is not None and goal != self._goal:
                 with self._lock:

@@ -448,6 +448,17 @@ class ZenohService(ABC):
     def publish(self, robot_id: str, topic: Topic, message: BaseModel, qos: Qos) -> None:
         """Put `message` on the robot's `topic` through a publisher cached per robot."""
         payload = encode(message)
+        self._publisher(robot_id, topic, qos).put(payload)
+        self.counters.count_processed()
+
+    def publish_if_watched(self, robot_id: str, topic: Topic, message: BaseModel, qos: Qos) -> None:
+        """Put `message` only while a subscriber matches (an operator's view of what the
+        service keeps in memory): nothing is encoded or sent while nobody looks."""
+        publisher = self._publisher(robot_id, topic, qos)
+        if publisher.matching_status.matching:
+            publisher.put(encode(message))
+
+    def _publisher(self, robot_id: str, topic: Topic, qos: Qos) -> zenoh.Publisher:
         with self._lock:
             publisher = self._publishers.get((robot_id, topic))
             if publisher is None:
@@ -458,8 +469,7 @@ class ZenohService(ABC):
                     congestion_control=qos.congestion_control,
                 )
                 self._publishers[(robot_id, topic)] = publisher
-        publisher.put(payload)
-        self.counters.count_processed()
+            return publisher
 
     # --- workers ---------------------------------------------------------------------------
 
