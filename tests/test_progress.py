@@ -1,0 +1,254 @@
+"""Progress checking and goal outcomes at the edge (services.progress, services.goal_outcome),
+alone on the messages of a tick and in the closed loop with the deployment's stages."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from common.grid import empty_grid
+from common.messages import RECOVERY_BEHAVIOURS, Waypoint
+from robot_agent.shield import SafetyShield
+from services.goal_outcome import GoalParams, GoalSupervisor, RecoveryParams
+from services.inference.registry import make_planner
+from services.inference.stage import InferenceStage
+from services.progress import ProgressChecker, ProgressParams
+from sim.runner import ClosedLoop
+from sim.scenarios.unix_maze import Scenario
+from sim.shapes import border_walls, fill_box
+from sim.world import World
+
+TICK = 0.2
+NO_POINTS = np.zeros((0, 2), np.float32)
+
+
+def waypoint(seq: int, goal_id: int = 7, **fields) -> Waypoint:
+    values = {
+        "robot_id": "r1",
+        "seq": seq,
+        "stamp": seq * TICK,
+        "x": 1.0,
+        "y": 0.0,
+        "path": NO_POINTS,
+        "waypoints": NO_POINTS,
+        "goal_x": 5.0,
+        "goal_y": 0.0,
+        "goal_id": goal_id,
+        "goal_reached": False,
+        "plan_ok": True,
+    }
+    return Waypoint(**(values | fields))
+
+
+def drive(supervisor, ticks, *, start=0, position=lambda seq: (0.0, 0.0), status="ok", **fields):
+    """Review `ticks` ticks of a robot at `position(seq)` whose plan has `status`; the
+    waypoints planned on and the GoalResults sent."""
+    planned, results = [], []
+    for seq in range(start, start + ticks):
+        wp, result = supervisor.review(
+            waypoint(seq, **fields), position(seq), "clear", status, "sac"
+        )
+        planned.append(wp)
+        if result is not None:
+            results.append(result)
+    return planned, results
+
+
+# --- the progress checker -------------------------------------------------------------------
+
+
+def test_a_robot_that_keeps_moving_is_never_stuck():
+    checker = ProgressChecker()
+    # 0.1 m/s for 100 s: 0.5 m every 5 s, within every 10-s window.
+    assert not any(checker.update(0.1 * k * TICK, 0.0, k * TICK) for k in range(500))
+    assert checker.progressed >= 19
+
+
+def test_a_robot_that_stands_is_stuck_once_the_timeout_has_passed_not_before():
+    params = ProgressParams()
+    checker = ProgressChecker(params)
+    stuck_at = next(k * TICK for k in range(1000) if checker.update(0.0, 0.0, k * TICK))
+    assert stuck_at == pytest.approx(params.progress_timeout_s)
+
+
+def test_motion_on_refused_ticks_is_no_progress_and_refusals_in_a_row_are_stuck_at_once():
+    params = ProgressParams(progress_timeout_s=60.0)
+    checker = ProgressChecker(params)
+    # It slides 0.1 m per tick (what a creeping fallback might move), every command refused.
+    stuck = [checker.update(0.1 * k, 0.0, k * TICK, "shield_stop") for k in range(20)]
+    assert checker.progressed == 0
+    assert stuck.index(True) == params.max_refused_ticks - 1
+    assert checker.refused_total == 20
+
+
+def test_a_slowed_command_still_makes_progress():
+    checker = ProgressChecker()
+    assert not any(checker.update(0.05 * k, 0.0, k * TICK, "shield_slow") for k in range(100))
+    assert checker.progressed > 0
+
+
+# --- the goal supervisor --------------------------------------------------------------------
+
+
+def test_a_robot_that_never_moves_gets_every_recovery_in_order_then_is_aborted_with_the_reason():
+    supervisor = GoalSupervisor()
+    planned, results = drive(supervisor, 600)
+    assert supervisor.history("r1") == list(RECOVERY_BEHAVIOURS)
+    ended = [r for r in results if r.outcome != "active"]
+    assert ended[0].outcome == "aborted"
+    assert ended[0].reason == f"stuck after {len(RECOVERY_BEHAVIOURS)} recoveries"
+    assert ended[0].recoveries == len(RECOVERY_BEHAVIOURS)
+    # Each recovery was on the waypoints planned on while it ran, in the same order.
+    seen = [wp.recovery for wp in planned if wp.recovery is not None]
+    assert [name for k, name in enumerate(seen) if k == 0 or seen[k - 1] != name] == list(
+        RECOVERY_BEHAVIOURS
+    )
+    assert planned[-1].goal_outcome == "aborted"
+    # The first stuck comes after the progress timeout, from the goal's first tick.
+    first = next(k for k, wp in enumerate(planned) if wp.recovery is not None)
+    assert first * TICK == pytest.approx(ProgressParams().progress_timeout_s)
+
+
+def test_sp_handoff_is_tried_only_for_the_sac_planner():
+    supervisor = GoalSupervisor()
+    for seq in range(600):
+        supervisor.review(waypoint(seq), (0.0, 0.0), "clear", "ok", "dwa")
+    assert supervisor.history("r1") == [n for n in RECOVERY_BEHAVIOURS if n != "sp_handoff"]
+    assert supervisor.snapshot()["r1"]["reason"] == "stuck after 4 recoveries"
+
+
+def test_progress_after_a_recovery_starts_the_order_over():
+    supervisor = GoalSupervisor(GoalParams(recovery=RecoveryParams(max_recoveries=3)))
+    _, _ = drive(supervisor, 60)  # stuck at 10 s: back_off
+    assert supervisor.history("r1") == ["back_off"]
+    # It moves on (1 m in 10 s), then stands again.
+    moved = drive(supervisor, 50, start=60, position=lambda seq: (0.02 * (seq - 60), 0.0))
+    assert moved[1][-1].outcome == "active"
+    drive(supervisor, 200, start=110, position=lambda seq: (1.0, 0.0))
+    assert supervisor.history("r1") == ["back_off", "back_off", "turn_to_free"]
+    assert supervisor.snapshot()["r1"]["reason"] == "stuck after 3 recoveries"
+
+
+def test_a_goal_in_an_obstacle_or_without_a_path_is_aborted_at_its_first_tick():
+    for status, reason in (("goal_blocked", "goal in an obstacle"), ("no_path", "no plan")):
+        supervisor = GoalSupervisor()
+        planned, results = drive(supervisor, 1, plan_ok=False, status=status)
+        assert (results[0].outcome, results[0].reason) == ("aborted", reason)
+        assert planned[0].goal_outcome == "aborted"
+
+
+def test_a_plan_lost_later_is_not_aborted_at_once():
+    supervisor = GoalSupervisor()
+    drive(supervisor, 1)
+    _, results = drive(supervisor, 5, start=1, plan_ok=False, status="no_path")
+    assert all(r.outcome == "active" for r in results)
+
+
+def test_a_cancelled_goal_ends_cancelled_and_its_ticks_get_a_stop():
+    supervisor = GoalSupervisor()
+    drive(supervisor, 3)
+    assert not supervisor.cancel("r1", 6)  # not its goal
+    assert supervisor.cancel("r1", 7)
+    planned, results = drive(supervisor, 3, start=3)
+    assert (results[0].outcome, results[0].reason) == ("cancelled", "cancelled on request")
+    stage = InferenceStage({"sp": make_planner("sp")}, "sp")
+    costmap = _costmap(planned[0])
+    assert stage.plan(costmap, planned[0]).planner == "stop:cancelled"
+    # Re-sent with the same id, it stays ended.
+    _, results = drive(supervisor, 10, start=6)
+    assert {r.outcome for r in results} == {"cancelled"}
+
+
+def test_a_cancel_that_comes_before_the_goals_first_tick_cancels_it():
+    supervisor = GoalSupervisor()
+    supervisor.cancel("r1", 7)
+    _, results = drive(supervisor, 1)
+    assert results[0].outcome == "cancelled"
+
+
+def test_the_inference_stage_answers_robot_side_recoveries_with_their_tagged_zero_command():
+    stage = InferenceStage({"sac": make_planner("dwa"), "sp": make_planner("sp")}, "sac")
+    for name in ("back_off", "turn_to_free", "wait"):
+        wp = waypoint(0).model_copy(update={"recovery": name})
+        command = stage.plan(_costmap(wp), wp)
+        assert (command.planner, command.v, command.w) == (f"recovery:{name}", 0.0, 0.0)
+    handoff = waypoint(0).model_copy(update={"recovery": "sp_handoff"})
+    assert stage.plan(_costmap(handoff), handoff).planner == "sp"
+
+
+def _costmap(wp: Waypoint):
+    from common.messages import Costmap
+
+    return Costmap(
+        **wp.derived_header(),
+        resolution=0.05,
+        origin_x=-4.0,
+        origin_y=-4.0,
+        data=np.zeros((160, 160), np.uint8),
+        robot_x=0.0,
+        robot_y=0.0,
+        robot_yaw=0.0,
+        robot_v=0.0,
+        robot_w=0.0,
+    )
+
+
+# --- in the closed loop ---------------------------------------------------------------------
+
+
+def facing_a_wall() -> Scenario:
+    """A 6 x 4 m room; the robot parked 3 cm from a wall it faces, its goal behind it: it
+    cannot turn on the spot without its corners sweeping into the wall."""
+    grid = empty_grid(6.0, 4.0, 0.05)
+    border_walls(grid, 0.15)
+    fill_box(grid, 4.0, 2.0, 0.2, 2.0)  # the wall: x 3.9 .. 4.1
+    return Scenario(
+        "facing_a_wall",
+        grid,
+        lambda: World(grid.copy()),
+        start=(3.66, 2.0, 0.0),  # front at 3.87
+        goal=(1.5, 2.0, math.pi),
+        description="parked facing a wall, the goal behind",
+    )
+
+
+@pytest.mark.parametrize("planner", ["sp", "dwa"])
+def test_a_robot_parked_facing_a_wall_is_stuck_recovers_and_reaches_its_goal_behind(planner):
+    scenario = facing_a_wall()
+
+    def run(recoveries):
+        loop = ClosedLoop(
+            scenario,
+            make_planner(planner),
+            pose_jitter=0.0,
+            max_time=40.0,
+            shield=SafetyShield(),
+            recoveries=recoveries,
+        )
+        return loop.run()
+
+    without = run(None)
+    assert without.aborted == "timeout" and not without.reached  # it stands there for good
+    result = run(GoalParams())
+    assert result.reached and result.aborted is None and not result.collisions
+    assert result.recoveries[0] == "back_off"
+    # Stuck declared within the progress timeout: the shield's refusals counted at once.
+    moved_back = next(k for k in result.ticks if k.v_cmd < 0.0)
+    assert moved_back.t <= ProgressParams().progress_timeout_s + TICK + 1e-6
+    assert min(k.x for k in result.ticks) < scenario.start[0] - 0.2  # it backed off
+
+
+def test_a_goal_inside_an_obstacle_of_the_map_ends_the_run_at_once():
+    grid = empty_grid(6.0, 4.0, 0.05)
+    border_walls(grid, 0.15)
+    fill_box(grid, 4.0, 2.0, 1.6, 1.6)  # a block: its centre is 0.8 m from any free floor
+    scenario = Scenario(
+        "goal_in_a_block", grid, lambda: World(grid.copy()), (1.0, 2.0, 0.0), (4.0, 2.0, 0.0), ""
+    )
+    result = ClosedLoop(
+        scenario, make_planner("sp"), shield=SafetyShield(), recoveries=GoalParams()
+    ).run()
+    assert result.aborted == "goal_aborted" and result.goal_reason == "goal in an obstacle"
+    assert result.time == 0.0
