@@ -54,6 +54,7 @@ from common.robot import CONTROL_PERIOD_S, GOAL_TOLERANCE_M, RobotModel
 from common.stats import percentiles_ms
 from common.transport import is_connected, open_session_retrying
 from robot_agent.drivers.base import Driver, GoalPose, SensorFrame
+from robot_agent.latency_guard import LatencyGuard, LatencyGuardSettings
 from robot_agent.recovery import RecoveryMotion, RecoveryMotionParams
 from robot_agent.shield import SafetyShield
 from robot_agent.telemetry import GoalTally, RecentRoundTrips, agent_readings
@@ -147,6 +148,7 @@ class AgentSettings(SacpSettings):
         description="Footprint, drive limits and LiDAR (SACP_ROBOT__LIMITS__V_MAX=...).",
     )
     shield: ShieldSettings = Field(default_factory=ShieldSettings)
+    latency_guard: LatencyGuardSettings = Field(default_factory=LatencyGuardSettings)
     recovery: RecoveryMotionParams = Field(
         default_factory=RecoveryMotionParams,
         description="The recovery motions the edge may ask for (robot_agent.recovery).",
@@ -208,7 +210,12 @@ class RobotAgent:
         self.driver = driver
         self.settings = s = settings or AgentSettings()
         self.metrics = AgentMetrics()
-        self.watchdog = LatencyWatchdog(s.command_timeout, s.max_command_age, s.robot.limits)
+        self.latency_guard = LatencyGuard(
+            s.latency_guard, s.command_timeout, s.max_command_age, s.robot.limits
+        )
+        self.watchdog = LatencyWatchdog(
+            s.command_timeout, self.latency_guard.max_command_age, s.robot.limits
+        )
         self.shield = (
             SafetyShield(
                 s.robot.footprint,
@@ -367,6 +374,7 @@ class RobotAgent:
                 v=odom.v,
                 w=odom.w,
                 shield=self._shield_verdict,
+                round_trip_s=self.latency_guard.round_trip(),
             )
             self._shield_verdict = "clear"
             scan_msg = frame.geometry.to_laserscan(self.robot_id, seq, frame.stamp, frame.ranges)
@@ -436,8 +444,9 @@ class RobotAgent:
             return UNKNOWN_SCAN  # not the answer to any scan this agent sent
         self.metrics.latencies.append(now - cmd.stamp)
         self._recent.add(now - cmd.stamp)
+        self.latency_guard.observe(now - cmd.stamp)
         ROUND_TRIP.labels(self.robot_id).observe(now - cmd.stamp)
-        if self.watchdog.on_command(cmd, now):
+        if self.watchdog.on_command(self.latency_guard.limit(cmd, now), now):
             observe_trace(cmd.trace)
             return None
         return str(self.watchdog.last_drop)

@@ -38,6 +38,7 @@ from services.costmap.stage import CostmapStage
 from services.goal_outcome import GoalSupervisor, review_goal
 from services.inference.service import PlannerChoice
 from services.inference.stage import InferenceStage, Pair, plan_or_each
+from services.latency_compensation import compensate
 from services.sharding import WORKER_SERVICE, Membership
 from services.waypoint.stage import WaypointStage
 
@@ -75,6 +76,7 @@ class PipelineWorker(ZenohService):
         )
         self.max_batch = settings.max_batch
         self.pair_deadline_s = settings.pair_deadline_ms / 1000.0
+        self.latency_compensation = settings.latency_compensation
         self.gather_budget_s = settings.gather_budget_ms / 1000.0
         self.membership = Membership(self.instance, replicas, self._on_workers_changed)
         self.admission = Admission(settings.admission)
@@ -241,6 +243,7 @@ class PipelineWorker(ZenohService):
             self._served.add(robot_id)
             goal = self._goals.get(robot_id)
         costmap = self.costmap_stage.update(scan, odometry)
+        costmap = compensate(costmap, odometry) if self.latency_compensation else costmap
         waypoint = self.waypoint_stage.update(costmap, goal)
         if waypoint is None:
             self.counters.count("no_goal")

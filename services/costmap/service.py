@@ -9,16 +9,24 @@ before it was processed counts as ``dropped_stale``.
 from __future__ import annotations
 
 import zenoh
+from pydantic import Field
 
 from common.keys import Topic
 from common.messages import LaserScan, Odometry
 from services.base import STAGE_QOS, MapSettings, SeqPairs, ZenohService
 from services.costmap.stage import CostmapStage
+from services.latency_compensation import compensate
 
 
 class CostmapServiceSettings(MapSettings):
     """Costmap service settings: the shared ones, the map and the costmap parameters
     (`SACP_*`; e.g. SACP_MAP_PATH, SACP_COSTMAP__RESOLUTION)."""
+
+    latency_compensation: bool = Field(
+        False,
+        description="Plan from the robot's pose predicted one reported round trip ahead "
+        "(services.latency_compensation); SACP_LATENCY_COMPENSATION.",
+    )
 
 
 class CostmapService(ZenohService):
@@ -30,6 +38,7 @@ class CostmapService(ZenohService):
     ):
         super().__init__(session, settings)
         self.stage = stage
+        self.latency_compensation = settings.latency_compensation
         self._pairs: SeqPairs[Odometry, LaserScan] = SeqPairs(self.counters)
         self._ticks = self.new_slot()  # robot_id -> (Odometry, LaserScan) of one seq
 
@@ -60,4 +69,5 @@ class CostmapService(ZenohService):
 
     def _answer_tick(self, scan: LaserScan, odometry: Odometry) -> None:
         costmap = self.stage.update(scan, odometry)
+        costmap = compensate(costmap, odometry) if self.latency_compensation else costmap
         self.publish(scan.robot_id, Topic.COSTMAP, costmap, STAGE_QOS)
