@@ -10,11 +10,13 @@ Layout (prefix `sacp` by default, so several deployments can share a mesh):
 
 from __future__ import annotations
 
+import os
 import re
 from enum import StrEnum
 
 ROBOT_ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 DEFAULT_PREFIX = "sacp"
+PREFIX_VARIABLE = "SACP_KEY_PREFIX"  # the deployment's prefix, as every process reads it
 
 # Ids become key chunks: no '/', no wildcard or reserved characters ('*', '$', '?', '#').
 _CHUNK = re.compile(ROBOT_ID_PATTERN)
@@ -103,6 +105,16 @@ def parse_robot_id(key: str, *, prefix: str = DEFAULT_PREFIX) -> str:
             f"key {key!r} is neither {prefix}/robot/<id>/<topic> nor {prefix}/alive/robot/<id>"
         )
     return validate_robot_id(robot_id)
+
+
+def prefix_from_env() -> str:
+    """The deployment's key prefix: SACP_KEY_PREFIX (what the services' and the agent's
+    settings read), else the default; ValueError naming the variable if it is no prefix."""
+    prefix = os.environ.get(PREFIX_VARIABLE, DEFAULT_PREFIX)
+    try:
+        return _checked_prefix(prefix)
+    except ValueError as err:
+        raise ValueError(f"{PREFIX_VARIABLE}: {err}") from err
 
 
 def _checked_chunk(value: str, what: str) -> str:

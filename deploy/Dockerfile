@@ -8,7 +8,10 @@
 # deploy/Dockerfile.dockerignore keeps the virtual environment, training runs and git out of
 # the build context.
 
-ARG PYTHON_IMAGE=python:3.11-slim
+# Pinned to a release (the Python the test suite runs on, on Debian 12). No digest: none
+# could be read from the registry where this was written; pin one where you build with
+#   docker buildx imagetools inspect python:3.11.7-slim-bookworm   (then PYTHON_IMAGE=...@sha256:...)
+ARG PYTHON_IMAGE=python:3.11.7-slim-bookworm
 
 FROM ${PYTHON_IMAGE} AS build
 ENV PIP_NO_CACHE_DIR=1 \
@@ -35,8 +38,10 @@ COPY --from=build /opt/venv /opt/venv
 # SAC planner loads SACP_POLICY_PATH. An image built without them can still serve dwa and sp
 # (SACP_PLANNER=dwa).
 COPY models/ /opt/sacplanner/models/
-# Client configs for the insecure router; the secure ones carry credentials and are mounted.
+# Client configs for the insecure router and for mutual TLS (no secret in either: the
+# certificates are mounted); the user/password ones carry credentials and are mounted.
 COPY deploy/zenoh/client.json5 /etc/sacplanner/zenoh/client.json5
+COPY deploy/zenoh/client-mtls.json5 /etc/sacplanner/zenoh/client-mtls.json5
 RUN useradd --system --uid 10001 --no-create-home --home-dir /nonexistent \
         --shell /usr/sbin/nologin sacp
 ENV PATH=/opt/venv/bin:$PATH \

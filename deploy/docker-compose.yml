@@ -7,31 +7,43 @@
 #                                        # pipeline workers sharing the robots, instead of the
 #                                        # three services
 #
-# This file runs the INSECURE router (deploy/zenoh/router.json5): for a lab or an isolated
-# robot network. Add docker-compose.secure.yml for user/password authentication and access
-# control (docs/deploy.md, "Secure mode").
+# This file runs the INSECURE router (deploy/zenoh/router.json5, plain tcp/): for a lab or an
+# isolated robot network. On any other network add docker-compose.mtls.yml (mutual TLS, the
+# recommended mode) or docker-compose.secure.yml (user/password over TLS): docs/deploy.md.
 #
 # Only the router's 7447/tcp is published: robots connect there. The services join the router
-# as Zenoh clients over the internal network `edge` (no published ports, no way out).
+# as Zenoh clients over the internal network `edge` (no published ports, no way out). Every
+# container runs as user 10001 on a read-only root filesystem (a tmpfs on /tmp), with no
+# capabilities and bounded CPU, memory and processes; variables: deploy/.env.example.
 
 name: sacplanner
 
-x-sacplanner: &sacplanner
+x-hardened: &hardened
   image: ${SACP_IMAGE:-sacplanner-edge:0.1.0}
   build:
     context: ..
     dockerfile: deploy/Dockerfile
   init: true
   restart: unless-stopped
-  networks: [edge]
-  depends_on:
-    router:
-      condition: service_started
+  user: "10001:10001"
+  read_only: true
+  tmpfs: ["/tmp:size=64m,mode=1777"]
   cap_drop: [ALL]
   security_opt: ["no-new-privileges:true"]
+  pids_limit: 256
   logging:
     driver: json-file
     options: { max-size: "10m", max-file: "3" }
+
+x-sacplanner: &sacplanner
+  <<: *hardened
+  networks: [edge]
+  depends_on:
+    router:
+      condition: service_healthy
+  deploy:
+    resources:
+      limits: { cpus: "1.0", memory: 1g }
 
 x-healthcheck: &healthcheck
   interval: 15s
@@ -40,21 +52,30 @@ x-healthcheck: &healthcheck
   start_period: 30s
 
 services:
+  # The Zenoh router, the project's own (`sacplanner router`: zenoh's router in the image's
+  # eclipse-zenoh, the one the tests run), configured by the mounted router config. Healthy
+  # once a client session links to it; the services wait for that.
   router:
-    image: eclipse/zenoh:1.10.2
-    command: ["-c", "/etc/zenoh/router.json5"]
-    volumes:
-      - ./zenoh:/etc/zenoh:ro
+    <<: *hardened
+    command: ["router"]
     environment:
-      RUST_LOG: ${ZENOH_LOG:-info}
+      SACP_ZENOH__CONFIG_FILE: /etc/sacplanner/zenoh/router.json5
+    volumes:
+      - type: bind
+        source: ./zenoh/router.json5
+        target: /etc/sacplanner/zenoh/router.json5
+        read_only: true
+        bind: { create_host_path: false }
     ports:
       - "${SACP_ROUTER_PORT:-7447}:7447/tcp"
     networks: [edge, robots]
-    init: true
-    restart: unless-stopped
-    logging:
-      driver: json-file
-      options: { max-size: "10m", max-file: "3" }
+    deploy:
+      resources:
+        limits: { cpus: "1.0", memory: 512m }
+    healthcheck:
+      <<: *healthcheck
+      start_period: 10s
+      test: ["CMD", "sacplanner", "health", "--router", "--config", "/etc/sacplanner/zenoh/client.json5", "--connect", "tcp/127.0.0.1:7447", "--timeout", "5"]
 
   costmap:
     <<: *sacplanner
@@ -63,6 +84,7 @@ services:
       SACP_ZENOH__MODE: client
       SACP_ZENOH__CONNECT: tcp/router:7447
       SACP_ZENOH__CONFIG_FILE: /etc/sacplanner/zenoh/client.json5
+      SACP_KEY_PREFIX: ${SACP_KEY_PREFIX:-sacp}
     healthcheck:
       <<: *healthcheck
       test: ["CMD", "sacplanner", "health", "--service", "costmap", "--timeout", "5"]
@@ -74,6 +96,7 @@ services:
       SACP_ZENOH__MODE: client
       SACP_ZENOH__CONNECT: tcp/router:7447
       SACP_ZENOH__CONFIG_FILE: /etc/sacplanner/zenoh/client.json5
+      SACP_KEY_PREFIX: ${SACP_KEY_PREFIX:-sacp}
     healthcheck:
       <<: *healthcheck
       test: ["CMD", "sacplanner", "health", "--service", "waypoint", "--timeout", "5"]
@@ -85,9 +108,13 @@ services:
       SACP_ZENOH__MODE: client
       SACP_ZENOH__CONNECT: tcp/router:7447
       SACP_ZENOH__CONFIG_FILE: /etc/sacplanner/zenoh/client.json5
+      SACP_KEY_PREFIX: ${SACP_KEY_PREFIX:-sacp}
       # Default local planner: sac (the shipped policy), dwa or sp.
       SACP_PLANNER: ${SACP_PLANNER:-sac}
       SACP_BATCH_WINDOW_MS: ${SACP_BATCH_WINDOW_MS:-2}
+    deploy:
+      resources:
+        limits: { cpus: "${SACP_INFERENCE_CPUS:-2.0}", memory: 2g }
     healthcheck:
       <<: *healthcheck
       test: ["CMD", "sacplanner", "health", "--service", "inference", "--timeout", "5"]
@@ -104,7 +131,12 @@ services:
       SACP_ZENOH__MODE: client
       SACP_ZENOH__CONNECT: tcp/router:7447
       SACP_ZENOH__CONFIG_FILE: /etc/sacplanner/zenoh/client.json5
+      SACP_KEY_PREFIX: ${SACP_KEY_PREFIX:-sacp}
       SACP_PLANNER: ${SACP_PLANNER:-sac}
+    # One worker plans on one core (torch on one thread): the limit is that core.
+    deploy:
+      resources:
+        limits: { cpus: "1.0", memory: 1536m }
     healthcheck:
       <<: *healthcheck
       test: ["CMD", "sacplanner", "health", "--service", "worker", "--timeout", "5"]
@@ -116,7 +148,7 @@ services:
     profiles: [sim]
     depends_on:
       router:
-        condition: service_started
+        condition: service_healthy
       inference:
         condition: service_healthy
     entrypoint: ["/bin/sh", "-c"]
@@ -126,6 +158,7 @@ services:
       SACP_ZENOH__MODE: client
       SACP_ZENOH__CONNECT: tcp/router:7447
       SACP_ZENOH__CONFIG_FILE: /etc/sacplanner/zenoh/client.json5
+      SACP_KEY_PREFIX: ${SACP_KEY_PREFIX:-sacp}
       SACP_CONNECT_TIMEOUT_S: "60"
     # Ctrl-C semantics: the agent stops its robot and prints its JSON summary.
     stop_signal: SIGINT

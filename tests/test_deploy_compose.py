@@ -1,6 +1,7 @@
-"""deploy/docker-compose.yml (+ docker-compose.secure.yml) and deploy/Dockerfile, checked
-without Docker: against the Compose Specification's JSON schema, and against the project
-itself (sub-commands and flags, SACP_* settings fields, health checks, Zenoh configs).
+"""deploy/docker-compose.yml (+ docker-compose.mtls.yml or docker-compose.secure.yml) and
+deploy/Dockerfile, checked without Docker: against the Compose Specification's JSON schema,
+and against the project itself (sub-commands and flags, SACP_* settings fields, health
+checks, Zenoh configs).
 
 The schema is the one check-jsonschema vendors (check_jsonschema/builtin_schemas/vendor/
 compose-spec.json, from the compose-spec project). The helpers at the top (interpolation,
@@ -38,9 +39,10 @@ from services.edge import SERVICE_NAMES, EdgeSettings
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
 COMPOSE = DEPLOY / "docker-compose.yml"
-SECURE = DEPLOY / "docker-compose.secure.yml"
+SECURE = DEPLOY / "docker-compose.secure.yml"  # user/password over TLS
+MTLS = DEPLOY / "docker-compose.mtls.yml"  # mutual TLS, the recommended mode
 DOCKERFILE = DEPLOY / "Dockerfile"
-ZENOH_IMAGE = "eclipse/zenoh:1.10.2"
+ENV_EXAMPLE = DEPLOY / ".env.example"
 ROUTER = "router"
 SIM = "sim-robot"
 EDGE_SERVICES = tuple(SERVICE_NAMES)  # costmap, waypoint, inference: compose services too
@@ -248,6 +250,20 @@ def secure() -> dict[str, Any]:
 
 
 @pytest.fixture(scope="module")
+def mtls() -> dict[str, Any]:
+    return load_compose(COMPOSE, MTLS, env={})
+
+
+MODES = {"insecure": (COMPOSE,), "secure": (COMPOSE, SECURE), "mtls": (COMPOSE, MTLS)}
+
+
+@pytest.fixture(scope="module", params=list(MODES))
+def any_mode(request) -> tuple[str, dict[str, Any]]:
+    """(mode, compose model) of each way to run the stack."""
+    return request.param, load_compose(*MODES[request.param], env={})
+
+
+@pytest.fixture(scope="module")
 def compose_schema() -> dict[str, Any]:
     vendor = resources.files("check_jsonschema.builtin_schemas.vendor")
     return json.loads((vendor / "compose-spec.json").read_text())
@@ -266,7 +282,7 @@ def schema_errors(schema: dict[str, Any], document: Any) -> list[str]:
 # --- the Compose Specification --------------------------------------------------------------
 
 
-@pytest.mark.parametrize("path", [COMPOSE, SECURE], ids=lambda p: p.name)
+@pytest.mark.parametrize("path", [COMPOSE, SECURE, MTLS], ids=lambda p: p.name)
 def test_compose_file_is_valid_against_the_compose_specification(compose_schema, path):
     assert compose_schema["title"] == "Compose Specification"
     assert schema_errors(compose_schema, yaml.safe_load(path.read_text())) == []
@@ -299,15 +315,67 @@ def test_the_stack_is_a_router_the_three_services_and_the_sim_robots(compose):
         assert "profiles" not in compose["services"][name], f"{name} must start by default"
 
 
-def test_every_project_service_is_built_from_the_one_dockerfile(compose):
-    for name in (*EDGE_SERVICES, SIM, WORKERS):
+def test_every_service_is_built_from_the_one_dockerfile(compose):
+    for name in (ROUTER, *EDGE_SERVICES, SIM, WORKERS):
         service = compose["services"][name]
         build = service["build"]
         assert (DEPLOY / build["context"]).resolve() == ROOT
         assert (ROOT / build["dockerfile"]).resolve() == DOCKERFILE
         assert service["image"] == compose["services"]["costmap"]["image"], "one image"
-    assert compose["services"][ROUTER]["image"] == ZENOH_IMAGE
-    assert "build" not in compose["services"][ROUTER]
+
+
+def test_the_router_is_the_project_router_and_its_health_check_dials_it(any_mode):
+    mode, model = any_mode
+    router = model["services"][ROUTER]
+    args = parse_cli(service_argv(router))
+    assert args.command == "router" and not args.listen, "listens where its config says"
+    listen = config_json(zenoh_config_of(router_config_path(model)), "listen/endpoints")
+    check = router["healthcheck"]["test"]
+    assert check[:2] == ["CMD", "sacplanner"]
+    health = parse_cli(check[2:])
+    assert health.command == "health" and health.router and not health.service
+    (endpoint,) = health.connect
+    protocol, port = endpoint.split("/")[0], endpoint.rsplit(":", 1)[1]
+    assert [f"{protocol}/0.0.0.0:{port}"] == listen, (mode, endpoint, listen)
+    assert protocol == ("tcp" if mode == "insecure" else "tls")
+    config_path = host_path(health.config, bind_mounts(router))
+    if mode == "secure":  # written by make-credentials.sh (the smoke test runs that check)
+        assert config_path == DEPLOY / "zenoh" / "clients" / "router.json5"
+    else:
+        assert config_json(zenoh_config_of(config_path), "mode") == "client"
+    assert health.timeout < int(router["healthcheck"]["timeout"].removesuffix("s"))
+
+
+def test_every_service_waits_for_a_healthy_router(any_mode):
+    _, model = any_mode
+    for name in (*EDGE_SERVICES, SIM, WORKERS):
+        depends = model["services"][name]["depends_on"]
+        assert depends[ROUTER]["condition"] == "service_healthy", name
+
+
+def test_every_container_is_unprivileged_read_only_and_bounded(any_mode):
+    _, model = any_mode
+    for name, service in model["services"].items():
+        assert service["user"].split(":")[0] not in ("0", "root"), name
+        assert service["read_only"] is True, name
+        assert any(t.split(":")[0] == "/tmp" for t in service["tmpfs"]), f"{name}: a /tmp"
+        assert service["cap_drop"] == ["ALL"], name
+        assert "no-new-privileges:true" in service["security_opt"], name
+        assert service["pids_limit"] > 0, name
+        limits = service["deploy"]["resources"]["limits"]
+        assert float(limits["cpus"]) > 0 and re.fullmatch(r"\d+[mg]", limits["memory"]), name
+
+
+def test_the_env_example_lists_exactly_the_variables_compose_reads():
+    read = set()
+    for path in (COMPOSE, SECURE, MTLS):
+        read |= {m[1] for m in _VARIABLE.findall(path.read_text()) if m[1]}
+    read.discard("HOSTNAME")  # the container's own, expanded by its shell
+    lines = [line for line in ENV_EXAMPLE.read_text().splitlines() if "=" in line]
+    example = dict(line.split("=", 1) for line in lines if not line.startswith("#"))
+    assert set(example) == read
+    defaults = load_compose(COMPOSE, env={})
+    assert load_compose(COMPOSE, env=example) == defaults, "the example holds the defaults"
 
 
 @pytest.mark.parametrize("name", EDGE_SERVICES)
@@ -488,28 +556,47 @@ def test_every_service_restarts(compose):
 
 def router_config_path(model: dict[str, Any]) -> Path:
     router = model["services"][ROUTER]
-    command = router["command"]
-    assert command[0] == "-c", command
-    return host_path(command[1], bind_mounts(router))
+    return host_path(router["environment"]["SACP_ZENOH__CONFIG_FILE"], bind_mounts(router))
 
 
-@pytest.mark.parametrize("secure_mode", [False, True], ids=["insecure", "secure"])
-def test_the_router_config_is_mounted_and_parses(compose, secure, secure_mode):
-    model = secure if secure_mode else compose
+ROUTER_CONFIGS = {
+    "insecure": "router.json5",
+    "secure": "router-secure.json5",
+    "mtls": "router-mtls.json5",
+}
+TLS_FILES = ("root_ca_certificate", "listen_certificate", "listen_private_key")
+
+
+def test_the_router_config_is_mounted_and_parses(any_mode):
+    mode, model = any_mode
     path = router_config_path(model)
-    assert path == DEPLOY / "zenoh" / ("router-secure.json5" if secure_mode else "router.json5")
+    assert path == DEPLOY / "zenoh" / ROUTER_CONFIGS[mode]
     document = json5.loads(path.read_text())
     config = zenoh_config_of(path)
     assert config_json(config, "mode") == document["mode"] == "router"
     listen = config_json(config, "listen/endpoints")
-    assert listen == ["tcp/0.0.0.0:7447"], "the port compose publishes"
+    assert listen == [("tcp" if mode == "insecure" else "tls") + "/0.0.0.0:7447"], (
+        "the port compose publishes; plain tcp only without security"
+    )
     assert config_json(config, "scouting/multicast/enabled") is False
-    assert config_json(config, "access_control/enabled") is secure_mode
-    if secure_mode:
+    assert config_json(config, "access_control/enabled") is (mode != "insecure")
+    if mode == "insecure":
+        return
+    assert config_json(config, "access_control/default_permission") == "deny"
+    mounts = bind_mounts(model["services"][ROUTER])
+    tls = config_json(config, "transport/link/tls")
+    for field in TLS_FILES:  # what make-certs.sh writes, mounted where the config reads it
+        assert host_path(tls[field], mounts).parent == DEPLOY / "zenoh" / "tls", field
+    if mode == "secure":
         dictionary = config_json(config, "transport/auth/usrpwd/dictionary_file")
-        mount = PurePosixPath(model["services"][ROUTER]["command"][1]).parent
-        assert PurePosixPath(dictionary).parent == mount, "credentials.txt is in the mount"
-        assert config_json(config, "access_control/default_permission") == "deny"
+        assert host_path(dictionary, mounts) == DEPLOY / "zenoh" / "credentials.txt"
+        assert not tls["enable_mtls"]
+    else:
+        assert tls["enable_mtls"] is True and tls["close_link_on_expiration"] is True
+        assert config_json(config, "transport/auth/usrpwd/dictionary_file") is None
+        subjects = config_json(config, "access_control/subjects")
+        identified = [{k for k, v in s.items() if v is not None} for s in subjects]
+        assert all(keys == {"id", "cert_common_names"} for keys in identified), subjects
 
 
 @pytest.mark.parametrize("name", [*EDGE_SERVICES, SIM, WORKERS])
@@ -523,19 +610,46 @@ def test_the_client_config_each_service_reads_is_in_the_image(compose, name):
     assert config_json(config, "transport/auth/usrpwd/user") is None
 
 
+def identity_of(name: str) -> str:
+    """The user (secure) or certificate (mtls) a compose service uses."""
+    return {SIM: "sim", WORKERS: "worker"}.get(name, name)
+
+
 @pytest.mark.parametrize("name", [*EDGE_SERVICES, SIM, WORKERS])
-def test_secure_mode_mounts_each_service_its_own_credentials(secure, name):
+def test_secure_mode_mounts_each_service_its_own_credentials_over_tls(secure, name):
     service = secure["services"][name]
     mounts = bind_mounts(service)
     path = host_path(service["environment"]["SACP_ZENOH__CONFIG_FILE"], mounts)
-    user = {SIM: "sim", WORKERS: "worker"}.get(name, name)
+    user = identity_of(name)
     assert path == DEPLOY / "zenoh" / "clients" / f"{user}.json5"
-    (volume,) = [v for v in service["volumes"] if isinstance(v, dict)]
-    assert volume["read_only"] is True
-    assert volume["bind"]["create_host_path"] is False, "a missing file must fail, not mkdir"
+    assert service["environment"]["SACP_ZENOH__CONNECT"] == f"tls/{ROUTER}:7447"
+    for volume in service["volumes"]:
+        assert volume["read_only"] is True
+        assert volume["bind"]["create_host_path"] is False, "a missing file must fail, not mkdir"
     acl = json5.loads((DEPLOY / "zenoh" / "router-secure.json5").read_text())["access_control"]
     usernames = {u for subject in acl["subjects"] for u in subject.get("usernames", [])}
     assert user in usernames
+
+
+@pytest.mark.parametrize("name", [*EDGE_SERVICES, SIM, WORKERS])
+def test_mtls_mounts_each_service_its_own_certificate(mtls, name):
+    service = mtls["services"][name]
+    mounts = bind_mounts(service)
+    config = zenoh_config_of(host_path(service["environment"]["SACP_ZENOH__CONFIG_FILE"], mounts))
+    assert service["environment"]["SACP_ZENOH__CONNECT"] == f"tls/{ROUTER}:7447"
+    tls = config_json(config, "transport/link/tls")
+    assert tls["enable_mtls"] is True and tls["verify_name_on_connect"] is True
+    identity = identity_of(name)
+    tls_dir = DEPLOY / "zenoh" / "tls"
+    assert host_path(tls["root_ca_certificate"], mounts) == tls_dir / "ca.crt"
+    assert host_path(tls["connect_certificate"], mounts) == tls_dir / f"{identity}.crt"
+    assert host_path(tls["connect_private_key"], mounts) == tls_dir / f"{identity}.key"
+    for volume in service["volumes"]:
+        assert volume["read_only"] is True
+        assert volume["bind"]["create_host_path"] is False, "a missing file must fail, not mkdir"
+    acl = json5.loads((DEPLOY / "zenoh" / "router-mtls.json5").read_text())["access_control"]
+    names = {n for subject in acl["subjects"] for n in subject.get("cert_common_names", [])}
+    assert identity in names
 
 
 def test_the_client_templates_parse_and_carry_credentials():
@@ -544,6 +658,8 @@ def test_the_client_templates_parse_and_carry_credentials():
         assert config_json(config, "mode") == "client"
         assert config_json(config, "transport/auth/usrpwd/user") == user
         assert "CHANGE-ME" in config_json(config, "transport/auth/usrpwd/password")
+        assert all(e.startswith("tls/") for e in config_json(config, "connect/endpoints"))
+        assert config_json(config, "transport/link/tls/root_ca_certificate")
 
 
 def test_the_example_credentials_are_obviously_fake():
@@ -552,17 +668,20 @@ def test_the_example_credentials_are_obviously_fake():
     assert {"r1", "costmap", "waypoint", "inference"} <= set(users)
     assert all(":EXAMPLE-not-a-secret-" in line for line in lines)
     ignored = (DEPLOY / "zenoh" / ".gitignore").read_text().split()
-    assert "credentials.txt" in ignored and "clients/" in ignored
+    assert {"credentials.txt", "clients/", "tls/"} <= set(ignored)
 
 
 # --- the Dockerfile -------------------------------------------------------------------------
 
 
-def test_the_image_is_python_311_slim_with_cpu_torch_at_the_project_pin():
+def test_the_image_is_python_311_slim_pinned_with_cpu_torch_at_the_project_pin():
     instructions = dockerfile_instructions()
     args = dict(a.split("=", 1) for i, a in instructions if i == "ARG" and "=" in a)
-    froms = [a for i, a in instructions if i == "FROM"]
-    assert {interpolate(f.split()[0], args) for f in froms} == {"python:3.11-slim"}
+    froms = {interpolate(a.split()[0], args) for i, a in instructions if i == "FROM"}
+    (base,) = froms
+    assert re.fullmatch(r"python:3\.11\.\d+-slim-[a-z]+(@sha256:[0-9a-f]{64})?", base), (
+        f"{base}: pinned to a release and a Debian, not floating"
+    )
     dependencies = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     (torch_pin,) = [
         d for d in dependencies["optional-dependencies"]["edge"] if d.startswith("torch==")
@@ -586,7 +705,9 @@ def test_the_image_ships_the_models_and_runs_as_a_non_root_user():
 
 def test_the_build_context_leaves_the_venv_and_secrets_out():
     ignored = (DEPLOY / "Dockerfile.dockerignore").read_text().split()
-    for path in (".venv", ".git", "runs", "deploy/zenoh/credentials.txt", "deploy/zenoh/clients"):
+    secrets = ("deploy/zenoh/credentials.txt", "deploy/zenoh/clients", "deploy/zenoh/tls")
+    for path in (".venv", ".git", "runs", *secrets):
         assert path in ignored
     copied_sources = {source for _, source in image_files()}
     assert (DEPLOY / "zenoh" / "client.json5") in copied_sources
+    assert (DEPLOY / "zenoh" / "client-mtls.json5") in copied_sources

@@ -8,7 +8,7 @@
 #   N            robots r1..rN            ROBOT_ID...  explicit robot ids (e.g. r1 r2 forklift-7)
 #   -o DIR       where to write (default: this script's folder, deploy/zenoh)
 #   -d PATH      the dictionary_file path written into router-secure.json5, as the router
-#                sees it (default /etc/zenoh/credentials.txt, the router container's mount)
+#                sees it (default /etc/sacplanner/zenoh/credentials.txt, the compose mount)
 #   -p PREFIX    the deployment's key prefix (default: $SACP_KEY_PREFIX, else sacp)
 #   -m MOUNT     the folder the router and the clients find DIR/tls/ files in (default
 #                /etc/sacplanner/tls, the compose mounts)
@@ -38,7 +38,7 @@ here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 # shellcheck source=acl.sh
 . "$here/acl.sh"
 out="$here"
-dictionary="/etc/zenoh/credentials.txt"
+dictionary="/etc/sacplanner/zenoh/credentials.txt"
 prefix="${SACP_KEY_PREFIX:-sacp}"
 mount="/etc/sacplanner/tls"
 

@@ -2,7 +2,10 @@
 
 Prints each instance's health as one JSON line. Exit code 0 only if every asked service
 (default: costmap, waypoint and inference) answered, and every instance that answered
-says it is serving; 1 otherwise.
+says it is serving; 1 otherwise. Keys are under SACP_KEY_PREFIX, as the services' are.
+
+``--router`` asks no service: exit 0 once a session reaches a Zenoh router (the router
+container's own healthcheck, which runs before any service is up).
 """
 
 from __future__ import annotations
@@ -39,22 +42,36 @@ def register(sub) -> None:
         metavar="EP",
         help="edge or router endpoint (repeatable; default tcp/127.0.0.1:7447)",
     )
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="Zenoh client config to check with (default SACP_ZENOH__CONFIG_FILE)",
+    )
+    p.add_argument(
+        "--router",
+        action="store_true",
+        help="only check that a Zenoh router answers (a link to it opens); ask no service",
+    )
     p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for answers")
     p.set_defaults(func=run)
 
 
 def query_health(
-    session: zenoh.Session, names: Sequence[str], timeout_s: float
+    session: zenoh.Session,
+    names: Sequence[str],
+    timeout_s: float,
+    prefix: str = keys.DEFAULT_PREFIX,
 ) -> dict[str, dict[str, Any]]:
     """Health of every instance that answered, by "service/instance"; asks again until each
     of `names` (at least one service, when `names` is empty) answered or `timeout_s` passed."""
     deadline = time.monotonic() + timeout_s
+    selector = keys.service_health_wildcard(prefix=prefix)
     answers: dict[str, dict[str, Any]] = {}
     while True:
         remaining = deadline - time.monotonic()
         if remaining <= 0:
             return answers
-        for reply in session.get(keys.service_health_wildcard(), timeout=min(remaining, 1.0)):
+        for reply in session.get(selector, timeout=min(remaining, 1.0)):
             if reply.ok is None:
                 continue
             answers[_instance_of(str(reply.ok.key_expr))] = _parse(reply.ok.payload.to_bytes())
@@ -101,13 +118,21 @@ def pipeline_names(answers: dict[str, dict[str, Any]]) -> list[str]:
 
 def run(args) -> int:
     names = args.service or []
-    settings = AgentZenohSettings(connect=args.connect) if args.connect else AgentZenohSettings()
+    try:
+        prefix = keys.prefix_from_env()
+    except ValueError as err:
+        print(f"sacplanner health: {err}", file=sys.stderr)
+        return 2
+    given = {"connect": args.connect, "config_file": args.config}
+    settings = AgentZenohSettings(**{k: v for k, v in given.items() if v})
     started = time.monotonic()
     try:
         with open_session_retrying(settings, timeout_s=args.timeout) as session:
+            if args.router:
+                return _router_answers(session)
             left = max(0.0, args.timeout - (time.monotonic() - started))
-            answers = query_health(session, names, left)
-    except TimeoutError as err:
+            answers = query_health(session, names, left, prefix)
+    except (TimeoutError, zenoh.ZError) as err:
         print(f"sacplanner health: {err}", file=sys.stderr)
         return 1
     for key in sorted(answers):
@@ -116,3 +141,13 @@ def run(args) -> int:
     for problem in problems:
         print(f"sacplanner health: {problem}", file=sys.stderr)
     return 1 if problems else 0
+
+
+def _router_answers(session: zenoh.Session) -> int:
+    """0 when the session's link is to a router (not a peer), printed as one JSON line."""
+    routers = [str(zid) for zid in session.info.routers_zid()]
+    print(json.dumps({"routers": routers}))
+    if routers:
+        return 0
+    print("sacplanner health: linked, but to no router", file=sys.stderr)
+    return 1
