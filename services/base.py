@@ -357,20 +357,33 @@ class ZenohService(ABC):
 
     # --- inputs ----------------------------------------------------------------------------
 
-    def subscribe(self, topic: Topic, model: type[M], handler: Callable[[str, M], None]) -> None:
+    def subscribe(
+        self,
+        topic: Topic,
+        model: type[M],
+        handler: Callable[[str, M], None],
+        wants: Callable[[str], bool] | None = None,
+    ) -> None:
         """Call `handler(robot_id, message)` for each valid `topic` message of an alive robot.
 
-        The handler runs under the service lock: it should only store the message.
+        The handler runs under the service lock: it should only store the message. With
+        `wants`, a message of a robot it declines (by id, from the key) is not even decoded:
+        e.g. a worker's share of the robots, where every worker hears every robot.
         """
         key = keys.robot_wildcard(topic, prefix=self.prefix)
         self._declared.append(
             self.session.declare_subscriber(
-                key, lambda sample: self._receive(topic, model, handler, sample)
+                key, lambda sample: self._receive(topic, model, handler, wants, sample)
             )
         )
 
     def _receive(
-        self, topic: Topic, model: type[M], handler: Callable[[str, M], None], sample: Any
+        self,
+        topic: Topic,
+        model: type[M],
+        handler: Callable[[str, M], None],
+        wants: Callable[[str], bool] | None,
+        sample: Any,
     ) -> None:
         key = str(sample.key_expr)
         try:
@@ -378,6 +391,12 @@ class ZenohService(ABC):
         except ValueError as err:
             self.reject_input(topic, None, "key", str(err))
             return
+        if wants is not None:
+            if not self.is_alive(robot_id):  # before `wants`: it may remember what it is asked
+                self.counters.count("ignored_not_alive")
+                return
+            if not wants(robot_id):
+                return
         try:
             message = decode(sample.payload, model)
         except MessageError as err:

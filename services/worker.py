@@ -95,8 +95,9 @@ class PipelineWorker(ZenohService):
 
     def declare_inputs(self) -> None:
         self._declared.append(self.membership.watch(self.session, self.prefix))
-        self.subscribe(Topic.ODOM, Odometry, self._on_odometry)
-        self.subscribe(Topic.SCAN, LaserScan, self._on_scan)
+        # Every worker hears every robot's ticks: only its own share is decoded.
+        self.subscribe(Topic.ODOM, Odometry, self._on_odometry, wants=self.membership.owns)
+        self.subscribe(Topic.SCAN, LaserScan, self._on_scan, wants=self.membership.owns)
         self.subscribe(Topic.GOAL, Goal, self._on_goal)
         self.subscribe(Topic.CANCEL, GoalCancel, lambda rid, c: self.goals.cancel(rid, c.goal_id))
         self.subscribe(Topic.PLANNER, PlannerChoice, self._on_planner_choice)

@@ -21,7 +21,7 @@ from waiting import wait_for
 from common import keys
 from common.codec import decode, encode
 from common.config import AgentZenohSettings, ZenohSettings
-from common.messages import Goal, Odometry, VelocityCommand
+from common.messages import Goal, LaserScan, Odometry, VelocityCommand
 from common.robot import DEFAULT_ROBOT
 from common.transport import open_session, open_session_retrying, run_router
 from robot_agent.agent import AgentSettings, RobotAgent
@@ -341,6 +341,15 @@ def test_serve_with_workers_refuses_a_missing_policy_before_starting_any(tmp_pat
 # -- batching under load -------------------------------------------------------------------
 
 
+def _open_space_scan(robot_id: str) -> LaserScan:
+    lidar = DEFAULT_ROBOT.lidar
+    return lidar.to_laserscan(robot_id, 1, time.time(), np.full(lidar.beams, np.inf, np.float32))
+
+
+def _standing_odometry(robot_id: str) -> Odometry:
+    return Odometry(robot_id=robot_id, seq=1, stamp=time.time(), x=0, y=0, yaw=0, v=0, w=0)
+
+
 class _CostmapWithArrivals(CostmapStage):
     """The real costmap stage; while it prepares the first tick, `arrive` runs (the other
     robots' ticks reaching the worker meanwhile, as under load)."""
@@ -367,11 +376,7 @@ def test_ticks_arriving_while_a_batch_is_prepared_share_its_forward_pass(budget_
         extra_planners=[],
         gather_budget_ms=budget_ms,
     )
-    lidar = DEFAULT_ROBOT.lidar
-    scan = lambda rid: lidar.to_laserscan(
-        rid, 1, time.time(), np.full(lidar.beams, np.inf, np.float32)
-    )  # noqa: E731
-    odom = lambda rid: Odometry(robot_id=rid, seq=1, stamp=time.time(), x=0, y=0, yaw=0, v=0, w=0)  # noqa: E731
+    scan, odom = _open_space_scan, _standing_odometry
     with ExitStack() as stack:
         stack.enter_context(_router(endpoint))
         robot = stack.enter_context(open_session_retrying(settings.zenoh, timeout_s=WAIT_S))
@@ -410,3 +415,27 @@ def test_ticks_arriving_while_a_batch_is_prepared_share_its_forward_pass(budget_
         assert wait_for(lambda: len(commands) == 3, WAIT_S)
         assert sorted(commands) == robots and commands[0] == robots[0]
         assert worker.counters.snapshot()["batches"] == batches
+
+
+def test_a_worker_decodes_the_ticks_of_its_own_robots_only():
+    """Every worker hears every robot: a malformed scan of another worker's robot is not
+    even decoded here (not rejected here: its owner rejects it), one of its own is."""
+    endpoint = loopback_endpoint()
+    with _router(endpoint), _worker(endpoint, "wa") as worker:
+        worker.membership.join("wb")
+        mine = next(r for r in FLEET if owners(r, ["wa", "wb"])[0] == "wa")
+        theirs = next(r for r in FLEET if owners(r, ["wa", "wb"])[0] == "wb")
+        settings = ZenohSettings(mode="client", listen=[], connect=[endpoint])
+        with open_session_retrying(settings, timeout_s=WAIT_S) as robot:
+            tokens = [
+                robot.liveliness().declare_token(keys.robot_alive_key(r)) for r in (mine, theirs)
+            ]
+            assert wait_for(lambda: worker.is_alive(mine) and worker.is_alive(theirs), WAIT_S)
+            rejected = lambda: sum(worker.counters.snapshot()["rejected"].values())  # noqa: E731
+            robot.put(keys.robot_key(theirs, keys.Topic.SCAN), b"\xc1 not msgpack")
+            robot.put(keys.robot_key(mine, keys.Topic.SCAN), b"\xc1 not msgpack")
+            assert wait_for(lambda: rejected() == 1, WAIT_S)
+            time.sleep(0.3)  # the other robot's scan, sent first, has long arrived
+            assert rejected() == 1
+            for token in tokens:
+                token.undeclare()
