@@ -637,6 +637,30 @@ class RobotAgent:
         }
 
     # -- goals -----------------------------------------------------------------------------
+    def goal_status(self) -> tuple[GoalPose | None, int, dict[str, Any]]:
+        """The goal followed, its id, and the Status goal fields (the edge's verdict on
+        `goal_id`, which may still be an older goal's): for a driver that reports outcomes."""
+        with self._lock:
+            return self._goal, self._goal_id, self._goal_fields()
+
+    def health(self) -> dict[str, Any]:
+        """A snapshot for on-robot diagnostics: states, command age, edge link, shield."""
+        now = time.monotonic()
+        linked = self._session is not None and is_connected(self._session)
+        with self._lock:
+            cmd, m = self.watchdog.command, self.metrics
+            return {
+                "state": self.state,
+                "watchdog": self.watchdog_state,
+                "shield": self._shield_state,
+                "command_age": None if cmd is None else max(0.0, now - cmd.stamp),
+                "edge_link": linked,
+                "edge_services": len(self._services_alive),
+                "round_trip": self._recent.latest(),
+                "shield_interventions": m.shield_interventions.total(),
+                "watchdog_stops": m.watchdog_stops.total(),
+            }
+
     def cancel_goal(self) -> int | None:
         """Cancel the current goal: the robot stops at once (within its deceleration limits),
         the edge ends the goal as cancelled, and it is no longer re-sent. Its id, or None

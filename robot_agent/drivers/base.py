@@ -52,6 +52,7 @@ class GoalPose:
     y: float
     yaw: float = 0.0
     frame_id: str = "map"
+    request: int = 0  # a driver's count of goals asked for: the same pose asked again is new
 
 
 class Driver(ABC):
