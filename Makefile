@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench lint venv clean
+.PHONY: demo test bench lint venv clean browser
 
 $(STAMP): pyproject.toml requirements-ros2.txt $(wildcard deploy/ros2/interfaces/*/*)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -19,7 +19,11 @@ demo: $(STAMP)
 	$(BIN)/sacplanner render --scenario c1 --out demo/
 	$(BIN)/sacplanner demo --robots 3 --planner sac --out demo/ --json demo/outcome.json
 
-test: $(STAMP)
+# The dashboard's browser test drives Debian's Chromium through Playwright (no browser download).
+browser:
+	@command -v chromium >/dev/null || (apt-get update -qq && apt-get install -y -qq chromium)
+
+test: $(STAMP) browser
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
 	$(BIN)/python -m pytest -q --timeout=120 -n 3 --dist loadgroup tests

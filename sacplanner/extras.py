@@ -12,6 +12,8 @@ EXTRA_OF_MODULE = {
     "skimage": "sim",
     "torch": "edge",
     "scipy": "edge",
+    "aiohttp": "edge",
+    "plotly": "edge",
     "gymnasium": "train",
     "rich": "train",
     "matplotlib": "train",

@@ -1,0 +1,1 @@
+"""The fleet dashboard: a web page fed live from Zenoh (`sacplanner dashboard`)."""
