@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-from geometry_msgs.msg import PoseStamped, Twist, TwistStamped
+from geometry_msgs.msg import PoseStamped, TwistStamped
 from nav_msgs.msg import Odometry
 from netutil import loopback_endpoint
 from rclpy.node import Node
@@ -130,7 +130,7 @@ class RosRobot:
         self._scan_pub = node.create_publisher(LaserScan, "scan", qos_profile_sensor_data)
         self._odom_pub = node.create_publisher(Odometry, "odom", 10)
         self._goal_pub = node.create_publisher(PoseStamped, "goal_pose", 1)
-        node.create_subscription(Twist, "cmd_vel", self._on_twist, 10)
+        node.create_subscription(TwistStamped, "cmd_vel", self._on_twist, 10)  # the default
         latched = QoSProfile(depth=10, durability=DurabilityPolicy.TRANSIENT_LOCAL)
         node.create_subscription(String, "sacp_agent/status", self._on_status, latched)
         self._closed = threading.Event()
@@ -163,10 +163,11 @@ class RosRobot:
         self._closed.set()
         self._sensors.join()
 
-    def _on_twist(self, msg: Twist) -> None:
-        self.robot.apply(msg.linear.x, msg.angular.z, "ros2")
+    def _on_twist(self, msg: TwistStamped) -> None:
+        v, w = msg.twist.linear.x, msg.twist.angular.z
+        self.robot.apply(v, w, "ros2")
         with self._lock:
-            self.twists.append((time.monotonic(), msg.linear.x, msg.angular.z))
+            self.twists.append((time.monotonic(), v, w))
 
     def _on_status(self, msg: String) -> None:
         with self._lock:

@@ -116,7 +116,7 @@ def _ros2(endpoint: str, scans: int) -> tuple[list[float], ...]:
             published.append(time.monotonic())
             scan_pub.publish(scan)
 
-        ros_driver = Ros2Driver("ros2")
+        ros_driver = Ros2Driver("ros2", {"cmd_vel_stamped": False})  # timed as a Twist
         driver = _timed(ros_driver, execute=True)
         try:
             with _at_rate(publish), RobotAgent("ros2", driver, _quiet_settings(endpoint)):

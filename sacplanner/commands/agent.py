@@ -42,8 +42,8 @@ log = logging.getLogger(__name__)
 
 PROGRESS_INTERVAL_S = 5.0
 ROS2_MISSING = (
-    "--driver ros2 needs the ROS 2 driver, which comes from `pip install .[ros2]` "
-    "(run in a sourced ROS 2 environment)"
+    "--driver ros2 needs the ROS 2 driver, which comes from `pip install .[ros2]` and "
+    "`python deploy/ros2/build_interfaces.py` (or a sourced ROS 2 environment)"
 )
 
 
@@ -88,6 +88,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="sim: write every robot's trajectory and summary here as JSON at the end",
     )
     add_metrics_options(parser, "one endpoint for every robot of this process")
+    parser.add_argument(
+        "--ros-args",
+        dest="ros_args",
+        nargs=argparse.REMAINDER,
+        default=None,
+        metavar="ARG",
+        help="--driver ros2: ROS arguments for the node, as any ROS 2 node takes them "
+        "(-p name:=value, -r from:=to, --params-file F, up to a `--` or the end of the line)",
+    )
     parser.set_defaults(func=run)
 
 
@@ -115,7 +124,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         with metrics_endpoint(settings.metrics):
             if args.driver == "ros2":
-                return _run_ros2(robot_ids, settings, args.duration)
+                return _run_ros2(robot_ids, settings, args.duration, args.ros_args or [])
+            if args.ros_args is not None:
+                print("error: --ros-args is for --driver ros2", file=sys.stderr)
+                return 2
             return _run_sim(robot_ids, settings, args)
     except TimeoutError as err:  # the edge never answered
         print(
@@ -139,18 +151,32 @@ def _settings(args: argparse.Namespace) -> AgentSettings:
     return settings.model_copy(update=update)
 
 
-def _run_ros2(robot_ids: list[str], settings: AgentSettings, duration: float | None) -> int:
+def _run_ros2(
+    robot_ids: list[str], settings: AgentSettings, duration: float | None, ros_args: list[str]
+) -> int:
     if len(robot_ids) != 1:
         print("error: --driver ros2 runs one robot; give one --robot-id", file=sys.stderr)
         return 2
+    if "--" in ros_args:  # ROS's end of its arguments: nothing of ours may follow
+        ros_args, rest = ros_args[: ros_args.index("--")], ros_args[ros_args.index("--") + 1 :]
+        if rest:
+            print(f"error: put {' '.join(rest)} before --ros-args", file=sys.stderr)
+            return 2
     try:
         from robot_agent.drivers import ros2  # optional: needs rclpy
+        from robot_agent.drivers.ros2_agent_params import ParameterError
     except ImportError as err:  # ModuleNotFoundError included
         print(f"error: {ROS2_MISSING} ({err})", file=sys.stderr)
         return 2
-    driver = ros2.create_driver(robot_ids[0], settings)
     try:
-        RobotAgent(robot_ids[0], driver, settings).run(duration)
+        driver = ros2.create_driver(robot_ids[0], settings, ros_args)
+    except (ParameterError, RuntimeError) as err:  # a bad parameter or a failed transition
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    try:
+        agent = RobotAgent(robot_ids[0], driver, driver.agent_settings)
+        driver.attach(agent)
+        agent.run(duration)
     finally:
         driver.close()
     return 0
