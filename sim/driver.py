@@ -30,6 +30,7 @@ from sim import core as sim_core
 from sim.core import Body
 from sim.kinematics import RobotState
 from sim.lidar import Lidar
+from sim.scenarios.crossing import crossing_world
 from sim.scenarios.unix_maze import CASES, add_unexpected, make_scenario, plan_path
 from sim.shapes import border_walls
 from sim.world import Contact, World
@@ -37,8 +38,9 @@ from sim.world import Contact, World
 log = logging.getLogger(__name__)
 
 Pose = tuple[float, float, float]
+CROSSING = "crossing"  # robots crossing one another's paths in one room (sim.scenarios.crossing)
 
-SCENARIOS = (*CASES, "open")
+SCENARIOS = (*CASES, "open", CROSSING)
 OPEN_ROOM_M = (12.0, 8.0)  # "open": an empty walled room, start and goal 8 m apart
 OPEN_START: Pose = (2.0, 4.0, 0.0)
 OPEN_GOAL: Pose = (10.0, 4.0, 0.0)
@@ -203,7 +205,9 @@ class SimWorld:
         spacing: float = FLEET_SPACING,
         **kwargs,
     ) -> SimWorld:
-        """Case "c1".."c4" of the UNIX maze, or "open" (an empty 12 x 8 m room).
+        """Case "c1".."c4" of the UNIX maze, "open" (an empty 12 x 8 m room), or "crossing"
+        (up to 4 robots crossing one another's paths in that room, a pedestrian walking
+        across: each robot has its own start and goal there).
 
         Robots are named `robot_ids` (default r1..rN). The first starts at the
         scenario's start; the others beside it, then in rows behind, `spacing`
@@ -214,6 +218,12 @@ class SimWorld:
         ids = list(robot_ids) if robot_ids is not None else [f"r{k + 1}" for k in range(robots)]
         if not ids or len(set(ids)) != len(ids):
             raise ValueError(f"need at least one robot and unique ids, got {ids}")
+        if name.lower() == CROSSING:
+            world, known_map, paths = crossing_world(len(ids))
+            placements = {
+                rid: (start, GoalPose(*goal)) for rid, (start, goal) in zip(ids, paths, strict=True)
+            }
+            return cls(world, placements, known_map, **kwargs)
         world, known_map, start, goal = _scenario_world(name)
         placements = _place_fleet(world, start, goal, ids, spacing)
         return cls(world, placements, known_map, **kwargs)

@@ -252,14 +252,16 @@ def test_a_malformed_payload_on_every_subscribed_key_is_counted_and_others_are_s
 
 @pytest.mark.timeout(120)
 def test_demo_runs_the_edge_and_a_fleet_as_processes_and_reports_each_robot(tmp_path):
+    """The default scene (robots crossing in one room), with its dashboard up meanwhile."""
     import json
     import subprocess
     import sys
+    import urllib.request
 
     from netutil import free_tcp_port
 
     out = tmp_path / "demo"
-    done = subprocess.run(
+    demo = subprocess.Popen(
         [
             sys.executable,
             "-m",
@@ -273,18 +275,33 @@ def test_demo_runs_the_edge_and_a_fleet_as_processes_and_reports_each_robot(tmp_
             "40",
             "--port",
             str(free_tcp_port()),
+            "--dashboard-port",
+            str(free_tcp_port()),
             "--out",
             str(out),
             "--json",
             str(out / "outcome.json"),
         ],
-        capture_output=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
         text=True,
-        timeout=110,
     )
-    assert done.returncode == 0, done.stderr[-2000:]
+    try:
+        first = demo.stdout.readline()
+        assert first.startswith("dashboard: http://127.0.0.1:"), first
+        url = first.split()[1]
+        with urllib.request.urlopen(url + "api/map", timeout=10) as reply:
+            assert json.loads(reply.read())["extent"] == [0.0, 12.0, 0.0, 8.0]  # the scene's room
+        stdout, stderr = demo.communicate(timeout=100)
+    finally:
+        if demo.poll() is None:
+            demo.kill()
+            demo.wait()
+    assert demo.returncode == 0, stderr[-2000:]
     robots = json.loads((out / "outcome.json").read_text())["robots"]
     assert sorted(robots) == ["r1", "r2"]
     assert all(r["accepted"] > 20 and r["collision"] is None for r in robots.values())
     assert sum(r["final_state"] == "goal_reached" for r in robots.values()) >= 1
-    assert (out / "fleet_open_sp.png").stat().st_size > 5000
+    assert (out / "fleet_crossing_sp.png").stat().st_size > 5000
+    with pytest.raises(OSError):  # the dashboard went with the demo
+        urllib.request.urlopen(url, timeout=5)

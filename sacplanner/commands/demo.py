@@ -1,10 +1,15 @@
 """``sacplanner demo``: the edge services and a simulated fleet as separate processes
-talking Zenoh over loopback (peer mode, no router), with a live status table, a
-final table of outcomes and trajectory pictures. Ctrl-C stops everything cleanly."""
+talking Zenoh over loopback (peer mode, no router), with a live status table, the fleet
+dashboard in a browser (its address printed; up while the demo runs), a final table of
+outcomes and trajectory pictures. Ctrl-C stops everything cleanly.
+
+The default scene, "crossing", is a fleet that shares one room: robots crossing one
+another's paths while a pedestrian walks across (sim.scenarios.crossing)."""
 
 from __future__ import annotations
 
 import json
+import select
 import signal
 import socket
 import subprocess
@@ -16,22 +21,33 @@ from rich.console import Console
 from rich.live import Live
 
 POLL_S = 0.5
+DASHBOARD_PORT = 8080
+DASHBOARD_START_S = 60.0  # it loads the edge's modules before it listens
 
 
 def register(sub) -> None:
     p = sub.add_parser("demo", help="edge services + simulated robots over Zenoh, live")
     p.add_argument("--robots", type=int, default=3, help="simulated robots in one world")
     p.add_argument("--planner", choices=["sac", "dwa", "sp"], default="sac")
-    p.add_argument("--scenario", default="open", help="open | c1 | c2 | c3 | c4")
+    p.add_argument(
+        "--scenario", default="crossing", help="crossing (1-4 robots) | open | c1 | c2 | c3 | c4"
+    )
     p.add_argument("--duration", type=float, default=60.0, help="longest run, s")
     p.add_argument("--out", type=Path, default=Path("demo"), help="pictures and JSON")
     p.add_argument("--json", type=Path, default=None, help="write the outcome here")
     p.add_argument("--port", type=int, default=None, help="edge port (default 7447 if free)")
+    p.add_argument(
+        "--dashboard-port",
+        type=int,
+        default=DASHBOARD_PORT,
+        help=f"port of the fleet dashboard on 127.0.0.1 (default {DASHBOARD_PORT}, or a free "
+        "one if taken; -1: no dashboard)",
+    )
     p.set_defaults(func=run)
 
 
-def _port(preferred: int | None) -> int:
-    for port in [preferred] if preferred else [7447, 0]:
+def _port(preferred: int | None, default: int = 7447) -> int:
+    for port in [preferred] if preferred else [default, 0]:
         with socket.socket() as s:
             try:
                 s.bind(("127.0.0.1", port))
@@ -61,12 +77,49 @@ def run(args) -> int:
         return _run(args, edge_log, log)
 
 
+def _scene_map(scenario: str, robots: int, out: Path) -> Path:
+    """The scene's static map as map_server YAML, for the dashboard to draw."""
+    from common.grid import save_map
+    from sim.driver import SimWorld
+
+    world = SimWorld.from_scenario(scenario, robots=robots)
+    return save_map(world.world.grid, out / f"scene_{scenario}.map.yaml")
+
+
+def _start_dashboard(
+    args, endpoint: str, scene: Path, log_file
+) -> tuple[subprocess.Popen | None, str | None]:
+    """`sacplanner dashboard` for the demo's edge; the process and its address once it
+    listens (None, None when off, or when it did not start: the demo runs without it)."""
+    if args.dashboard_port < 0:
+        return None, None
+    port = _port(None, args.dashboard_port)
+    proc = subprocess.Popen(
+        _cli("dashboard", "--connect", endpoint, "--map", str(scene),
+             "--listen", f"127.0.0.1:{port}", "--allow-goals"),
+        stdout=subprocess.PIPE,
+        stderr=log_file,
+        text=True,
+    )  # fmt: skip
+    ready, _, _ = select.select([proc.stdout], [], [], DASHBOARD_START_S)
+    line = proc.stdout.readline() if ready else ""
+    if not line.startswith("dashboard on "):
+        _stop(proc)
+        return None, None
+    return proc, line.split()[-1]
+
+
 def _run(args, edge_log, agent_log) -> int:
     from common.config import AgentZenohSettings
     from common.transport import open_session_retrying
     from sacplanner.demo_view import FleetStatus, outcome_table, plot_fleet
 
     console = Console()
+    try:
+        scene = _scene_map(args.scenario, args.robots, args.out)  # before anything starts
+    except ValueError as err:
+        console.print(f"[red]sacplanner demo: {err}[/red]")
+        return 2
     port = _port(args.port)
     endpoint = f"tcp/127.0.0.1:{port}"
     trajectories = args.out / "trajectories.json"
@@ -76,6 +129,14 @@ def _run(args, edge_log, agent_log) -> int:
         stdout=subprocess.DEVNULL,
         stderr=edge_log,
     )
+    with open(args.out / "dashboard.log", "w") as dashboard_log:
+        dashboard, url = _start_dashboard(args, endpoint, scene, dashboard_log)
+    if url is not None:
+        console.print(
+            f"[bold]dashboard: {url}[/bold] (open it in a browser; up while the demo runs)"
+        )
+    elif args.dashboard_port >= 0:
+        console.print(f"[yellow]the dashboard did not start; see {args.out / 'dashboard.log'}[/]")
     agent_cmd = [
         "agent",
         "--scenario",
@@ -124,6 +185,8 @@ def _run(args, edge_log, agent_log) -> int:
         _stop(fleet)
     finally:
         _stop(fleet)
+        if dashboard is not None:
+            _stop(dashboard)
         _stop(edge)
     summaries = {}
     for line in (fleet.stdout.read() if fleet.stdout else "").splitlines():
