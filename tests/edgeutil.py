@@ -1,5 +1,5 @@
-"""An edge (services.edge.run_edge, or one pipeline worker: run_worker) served from a thread
-for the length of a with-block."""
+"""An edge (services.edge.run_edge, or one pipeline worker: run_worker), or a Zenoh router,
+served from a thread for the length of a with-block."""
 
 from __future__ import annotations
 
@@ -7,6 +7,8 @@ import threading
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 
+from common.config import ZenohSettings
+from common.transport import run_router
 from services.edge import EdgeSettings, run_edge, run_worker
 
 
@@ -23,6 +25,13 @@ def edge_in_thread(
 def worker_in_thread(settings: EdgeSettings, wait_s: float = 8.0) -> Iterator[None]:
     """One pipeline worker until the block ends, as edge_in_thread."""
     with _serving(run_worker, (settings, 1), "worker", wait_s):
+        yield
+
+
+@contextmanager
+def router_in_thread(endpoint: str, wait_s: float = 8.0) -> Iterator[None]:
+    """A Zenoh router listening on `endpoint` until the block ends, as edge_in_thread."""
+    with _serving(run_router, (ZenohSettings(listen=[endpoint]),), "router", wait_s):
         yield
 
 

@@ -1,0 +1,284 @@
+"""Recovery motions on the robot (robot_agent.recovery), and goal outcomes end to end: a
+simulated robot and its agent, a pipeline worker and a router on real Zenoh over loopback."""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+from edgeutil import router_in_thread, worker_in_thread
+from netutil import loopback_endpoint
+from waiting import wait_for
+
+from common import keys
+from common.codec import decode
+from common.config import AgentZenohSettings, ZenohSettings
+from common.grid import OccupancyGrid, empty_grid, save_map
+from common.messages import GoalResult, Odometry, Status, VelocityCommand
+from common.robot import LidarParams
+from common.transport import open_session_retrying
+from robot_agent.agent import AgentSettings, RobotAgent
+from robot_agent.drivers.base import GoalPose
+from robot_agent.recovery import RecoveryMotion, RecoveryMotionParams
+from sacplanner.cli import main
+from services.edge import EdgeSettings
+from services.goal_outcome import GoalParams
+from services.progress import ProgressParams
+from sim.driver import SimWorld
+from sim.shapes import border_walls, fill_box
+from sim.world import World
+
+WAIT_S = 8.0
+DT = 0.05  # the agent's control period
+
+
+def drive(motion: RecoveryMotion, name: str, pose, seconds: float):
+    """Integrate the motion's commands (unicycle, no slip) from `pose`; the poses and the
+    commands, one per control period."""
+    x, y, yaw = pose
+    poses, commands = [pose], []
+    for _ in range(round(seconds / DT)):
+        v, w = motion.command(name, (x, y, yaw))
+        commands.append((v, w))
+        x, y, yaw = x + v * math.cos(yaw) * DT, y + v * math.sin(yaw) * DT, yaw + w * DT
+        poses.append((x, y, yaw))
+    return poses, commands
+
+
+def test_back_off_reverses_along_the_robots_own_recent_path():
+    motion = RecoveryMotion()
+    # It came along y = 0 up to x = 1, then turned left and drove 0.15 m up to (1, 0.15).
+    for k in range(21):
+        motion.record((0.05 * k, 0.0, 0.0))
+    for k in range(1, 4):
+        motion.record((1.0, 0.05 * k, math.pi / 2))
+    poses, commands = drive(motion, "back_off", (1.0, 0.15, math.pi / 2), 4.0)
+    assert all(v <= 0.0 for v, _ in commands)  # only backwards
+    assert commands[-1] == (0.0, 0.0)  # and it ends
+    x, y, _ = poses[-1]
+    # 0.3 m back along the path is (0.85, 0): it left the straight line behind it.
+    assert math.hypot(x - 0.85, y - 0.0) < 0.08
+    travelled = sum(math.dist(a[:2], b[:2]) for a, b in zip(poses, poses[1:], strict=False))
+    assert travelled <= RecoveryMotionParams().back_off_m + 0.01
+
+
+def test_back_off_without_a_path_goes_straight_back():
+    motion = RecoveryMotion()
+    poses, commands = drive(motion, "back_off", (2.0, 1.0, math.pi), 4.0)
+    x, y, yaw = poses[-1]
+    assert (x, y, yaw) == pytest.approx((2.3, 1.0, math.pi), abs=0.04)  # within ARRIVED_M
+    assert commands[-1] == (0.0, 0.0)
+
+
+def test_turn_to_free_turns_towards_the_sector_with_the_farthest_return():
+    params = LidarParams()
+    angles = params.angle_min + params.angle_increment * np.arange(params.beams)
+    ranges = np.full(params.beams, 0.4, np.float32)  # boxed in at 0.4 m ...
+    ranges[np.abs(angles + math.pi / 2) < math.radians(14)] = np.inf  # ... but for the right
+    motion = RecoveryMotion()
+    pose = (0.0, 0.0, 0.3)
+    motion.set_scan(params.geometry.to_laserscan("r1", 0, 0.0, ranges), pose)
+    assert motion.freest_direction(pose) == pytest.approx(-math.pi / 2)
+    poses, commands = drive(motion, "turn_to_free", pose, 4.0)
+    assert all(v == 0.0 and w <= 0.0 for v, w in commands)  # in place, to the right
+    assert poses[-1][2] == pytest.approx(0.3 - math.pi / 2, abs=0.1)
+    assert commands[-1] == (0.0, 0.0)
+
+
+def test_wait_stands_still():
+    _, commands = drive(RecoveryMotion(), "wait", (0.0, 0.0, 0.0), 1.0)
+    assert set(commands) == {(0.0, 0.0)}
+
+
+# --- end to end -------------------------------------------------------------------------------
+
+
+@dataclass
+class Watched:
+    """What a watcher session saw of robot r1 on the router."""
+
+    results: list[GoalResult] = field(default_factory=list)
+    odometry: list[Odometry] = field(default_factory=list)
+    commands: list[VelocityCommand] = field(default_factory=list)
+    statuses: queue.Queue = field(default_factory=queue.Queue)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def outcomes(self) -> list[str]:
+        with self.lock:
+            return [r.outcome for r in self.results]
+
+    def recoveries(self) -> list[str]:
+        with self.lock:
+            names = [r.recovery for r in self.results if r.recovery is not None]
+        return [n for k, n in enumerate(names) if k == 0 or names[k - 1] != n]
+
+    def status_where(self, condition, timeout_s: float = WAIT_S) -> Status | None:
+        end = threading.Event()
+        timer = threading.Timer(timeout_s, end.set)
+        timer.start()
+        try:
+            while not end.is_set():
+                try:
+                    status = self.statuses.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                if condition(status):
+                    return status
+            return None
+        finally:
+            timer.cancel()
+
+
+@dataclass
+class Rig:
+    endpoint: str
+    robot: object
+    agent: RobotAgent
+    watched: Watched
+
+
+@contextmanager
+def rig(
+    tmp_path, grid: OccupancyGrid | None, start, goal, goals: GoalParams | None = None
+) -> Iterator[Rig]:
+    """A router, one pipeline worker (SP planner; `grid` its static map), a simulated
+    robot in `grid` (or the open room) with its agent, and a watcher."""
+    endpoint = loopback_endpoint()
+    settings = EdgeSettings(
+        zenoh=ZenohSettings(mode="client", listen=[], connect=[endpoint]),
+        instance="w1",
+        planner="sp",
+        extra_planners=[],
+        map_path=save_map(grid, tmp_path / "room.yaml") if grid is not None else None,
+        goals=goals or GoalParams(),
+    )
+    watched = Watched()
+    with ExitStack() as stack:
+        stack.enter_context(router_in_thread(endpoint))
+        stack.enter_context(worker_in_thread(settings))
+        if grid is not None:
+            world = SimWorld(World(grid.copy()), {"r1": (start, GoalPose(*goal))}, grid)
+        else:
+            world = SimWorld.from_scenario("open", robots=1)
+        sim = stack.enter_context(world)
+        session = stack.enter_context(
+            open_session_retrying(
+                ZenohSettings(mode="client", listen=[], connect=[endpoint]), timeout_s=WAIT_S
+            )
+        )
+        for topic, model, sink in (
+            (keys.Topic.GOAL_RESULT, GoalResult, watched.results),
+            (keys.Topic.ODOM, Odometry, watched.odometry),
+            (keys.Topic.CMD_VEL, VelocityCommand, watched.commands),
+        ):
+            session.declare_subscriber(keys.robot_key("r1", topic), _collect(model, sink, watched))
+        session.declare_subscriber(
+            keys.robot_key("r1", keys.Topic.STATUS),
+            lambda s: watched.statuses.put(decode(s.payload, Status)),
+        )
+        agent_settings = AgentSettings(
+            zenoh=AgentZenohSettings(mode="client", connect=[endpoint]),
+            connect_timeout_s=WAIT_S,
+            status_hz=5.0,
+        )
+        agent = stack.enter_context(RobotAgent("r1", sim.robot("r1"), agent_settings))
+        yield Rig(endpoint, sim.robot("r1"), agent, watched)
+
+
+def _collect(model, sink: list, watched: Watched):
+    def on_sample(sample) -> None:
+        message = decode(sample.payload, model)
+        with watched.lock:
+            sink.append(message)
+
+    return on_sample
+
+
+def room_with_a_wall() -> OccupancyGrid:
+    grid = empty_grid(6.0, 4.0, 0.05)
+    border_walls(grid, 0.15)
+    fill_box(grid, 4.0, 2.0, 0.2, 2.0)  # a wall, x 3.9 .. 4.1
+    return grid
+
+
+@pytest.mark.timeout(90)
+def test_facing_a_wall_the_shields_refusals_reach_the_edge_are_no_progress_and_it_recovers(
+    tmp_path,
+):
+    # A progress timeout far beyond the test: only the refusals counted can make it stuck.
+    goals = GoalParams(progress=ProgressParams(progress_timeout_s=600.0))
+    start, goal = (3.66, 2.0, 0.0), (1.5, 2.0, math.pi)  # 3 cm from the wall, goal behind
+    with rig(tmp_path, room_with_a_wall(), start, goal, goals) as r:
+        w = r.watched
+        assert wait_for(lambda: "reached" in w.outcomes(), 60, 0.2), (w.outcomes(), r.agent.state)
+        with w.lock:
+            refused = [o for o in w.odometry if o.shield == "shield_stop"]
+        assert refused, "no refusal reached the edge"
+        first_recovery = next(res for res in w.results if res.recovery is not None)
+        assert first_recovery.recovery == "back_off"
+        assert first_recovery.stamp >= refused[0].stamp  # declared after the refusals came
+        assert w.recoveries()[0] == "back_off"
+        status = w.status_where(lambda s: s.goal_outcome == "reached")
+        assert status is not None and status.recoveries >= 1
+        assert r.robot.collision is None
+
+
+@pytest.mark.timeout(90)
+def test_a_goal_inside_an_obstacle_is_aborted_at_once_and_the_cli_then_sends_one_it_reaches(
+    tmp_path, capsys
+):
+    grid = empty_grid(6.0, 4.0, 0.05)
+    border_walls(grid, 0.15)
+    fill_box(grid, 4.0, 2.0, 1.6, 1.6)  # a block; its centre is 0.8 m from free floor
+    with rig(tmp_path, grid, (1.0, 2.0, 0.0), (4.0, 2.0, 0.0)) as r:
+        status = r.watched.status_where(lambda s: s.goal_outcome == "aborted")
+        assert status is not None, r.watched.outcomes()
+        assert status.goal_reason == "goal in an obstacle" and status.recoveries == 0
+        assert r.watched.outcomes()[0] == "aborted"  # its first verdict
+        assert math.dist(r.robot.pose[:2], (1.0, 2.0)) < 0.05  # it never moved
+        # The aborted goal is not re-sent by the agent, so an operator's goal holds.
+        code = main(["goal", "r1", "2.5", "0.8", "--wait", "40", "--connect", r.endpoint])
+        assert code == 0, capsys.readouterr()
+        assert ": reached" in capsys.readouterr().out
+        assert math.dist(r.robot.pose[:2], (2.5, 0.8)) < 0.35
+
+
+def _moving(robot) -> bool:
+    return robot.velocity[0] > 0.1
+
+
+@pytest.mark.timeout(90)
+def test_cancelling_a_goal_stops_the_robot_and_ends_the_goal_cancelled(tmp_path):
+    with rig(tmp_path, None, None, None) as r:
+        assert wait_for(lambda: _moving(r.robot), 20, 0.05), r.agent.state
+        goal_id = r.agent.cancel_goal()
+        assert goal_id is not None
+        assert wait_for(lambda: r.robot.velocity == (0.0, 0.0), 5, 0.05)
+        assert wait_for(lambda: "cancelled" in r.watched.outcomes(), WAIT_S, 0.1)
+        stopped_at = r.robot.pose
+        status = r.watched.status_where(lambda s: s.goal_outcome == "cancelled")
+        assert status is not None and status.goal_id == goal_id
+        # The edge answers its ticks with stops, and the robot stays where it stopped.
+        with r.watched.lock:
+            n = len(r.watched.commands)
+        assert wait_for(lambda: len(r.watched.commands) >= n + 5, WAIT_S, 0.1)
+        with r.watched.lock:
+            assert {c.planner for c in r.watched.commands[n:]} == {"stop:cancelled"}
+        assert math.dist(r.robot.pose[:2], stopped_at[:2]) < 0.01
+
+
+@pytest.mark.timeout(90)
+def test_the_cli_cancels_the_goal_a_robot_reports(tmp_path, capsys):
+    with rig(tmp_path, None, None, None) as r:
+        assert wait_for(lambda: _moving(r.robot), 20, 0.05), r.agent.state
+        code = main(["goal", "--cancel", "--robot", "r1", "--connect", r.endpoint])
+        assert code == 0, capsys.readouterr()
+        assert ": cancelled" in capsys.readouterr().out
+        assert wait_for(lambda: r.robot.velocity == (0.0, 0.0), 5, 0.05)
+        assert wait_for(lambda: "cancelled" in r.watched.outcomes(), WAIT_S, 0.1)
