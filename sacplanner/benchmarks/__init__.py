@@ -20,4 +20,5 @@ BENCHES: dict[str, str] = {
     "latency": "sacplanner.benchmarks.latency_bench",
     "fleet": "sacplanner.benchmarks.fleet_bench",
     "failover": "sacplanner.benchmarks.failover_bench",
+    "stress": "sacplanner.benchmarks.stress_bench",
 }
