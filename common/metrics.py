@@ -61,7 +61,7 @@ HOP = Histogram(
 BATCH_SIZE = Histogram(
     "sacp_worker_batch_size",
     "Robots planned in one pass of a pipeline worker.",
-    ["instance"],
+    ["service_instance"],
     buckets=BATCH_BUCKETS,
 )
 
@@ -175,7 +175,8 @@ def metrics_endpoint(settings: MetricsSettings | None) -> Iterator[int | None]:
 def service_readings(health: dict[str, Any]) -> Iterator[Reading]:
     """A service's health answer (services.base.ZenohService.health) as readings: its
     counters, its robots, and a pipeline worker's admission figures."""
-    ids = {"service": str(health["service"]), "instance": str(health["instance"])}
+    # Not `instance`: Prometheus gives that label to the scrape target.
+    ids = {"service": str(health["service"]), "service_instance": str(health["instance"])}
 
     def reading(name: str, kind: Literal["counter", "gauge"], help_: str, value: Any, **more):
         return Reading(f"sacp_service_{name}", kind, help_, {**ids, **more}, float(value))

@@ -68,15 +68,15 @@ def test_a_serving_worker_and_its_robot_expose_histograms_and_counters():
         assert trips >= 5
         assert value(first, "sacp_stage_seconds_count", stage="inference") >= 5
         assert value(first, "sacp_hop_seconds_count", hop="costmap->waypoint") >= 5
-        batches = value(first, "sacp_worker_batch_size_count", instance=worker_instance)
+        batches = value(first, "sacp_worker_batch_size_count", service_instance=worker_instance)
         assert batches >= 5
-        assert value(first, "sacp_service_serving", instance=worker_instance) == 1.0
-        assert value(first, "sacp_service_robots", instance=worker_instance) == 1.0
+        assert value(first, "sacp_service_serving", service_instance=worker_instance) == 1.0
+        assert value(first, "sacp_service_robots", service_instance=worker_instance) == 1.0
         assert value(first, "sacp_agent_watchdog_state", robot="r1", state="driving") == 1.0
         assert value(first, "sacp_agent_commands_accepted_total", robot="r1") >= 5
         assert value(first, "sacp_agent_watchdog_seconds_total", robot="r1", state="driving") > 0
 
-        # A malformed scan of an alive robot: counted by topic and field, nothing else lost.
+        # A malformed goal of an alive robot: counted by topic and field, nothing else lost.
         bad = stack.enter_context(
             open_session_retrying(
                 ZenohSettings(mode="client", listen=[], connect=[endpoint]), timeout_s=WAIT_S
@@ -85,10 +85,13 @@ def test_a_serving_worker_and_its_robot_expose_histograms_and_counters():
         token = bad.liveliness().declare_token(keys.robot_alive_key("r9"))
 
         def rejected() -> float:
-            bad.put(keys.robot_key("r9", keys.Topic.SCAN), b"\xc1 not msgpack")
+            bad.put(keys.robot_key("r9", keys.Topic.GOAL), b"\xc1 not msgpack")
             samples = scrape(port)
             return value(
-                samples, "sacp_service_rejected_total", instance=worker_instance, topic="scan"
+                samples,
+                "sacp_service_rejected_total",
+                service_instance=worker_instance,
+                topic="goal",
             )
 
         assert wait_for(lambda: rejected() >= 1, 10, 0.3)
@@ -96,12 +99,16 @@ def test_a_serving_worker_and_its_robot_expose_histograms_and_counters():
         assert wait_for(lambda: agent.metrics.accepted >= accepted + 5, WAIT_S)
         later = scrape(port)
         assert value(later, "sacp_agent_round_trip_seconds_count", robot="r1") > trips
-        assert value(later, "sacp_worker_batch_size_count", instance=worker_instance) > batches
+        assert (
+            value(later, "sacp_worker_batch_size_count", service_instance=worker_instance) > batches
+        )
         del token
     # The worker closed: its figures leave the endpoint with it (no stale services).
     with metrics_endpoint(MetricsSettings(port=0)) as own_port:
         assert own_port is not None
-        assert value(scrape(own_port), "sacp_service_serving", instance=worker_instance) == 0.0
+        assert (
+            value(scrape(own_port), "sacp_service_serving", service_instance=worker_instance) == 0.0
+        )
 
 
 def test_a_taken_metrics_port_fails_at_start():
