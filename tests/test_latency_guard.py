@@ -18,7 +18,7 @@ from common.codec import decode, encode
 from common.config import ZenohSettings
 from common.keys import Topic
 from common.messages import Costmap, LaserScan, Odometry, VelocityCommand
-from common.robot import DriveLimits
+from common.robot import DriveLimits, LidarParams
 from common.transport import open_session_retrying
 from robot_agent.agent import AgentSettings
 from robot_agent.latency_guard import LatencyGuard, LatencyGuardSettings
@@ -153,19 +153,8 @@ def test_compensation_moves_only_the_robots_pose_and_never_beyond_its_horizon():
 
 
 def _scan(seq: int, stamp: float) -> LaserScan:
-    beams = 360
-    increment = 2 * math.pi / beams
-    return LaserScan(
-        robot_id="r1",
-        seq=seq,
-        stamp=stamp,
-        angle_min=-math.pi,
-        angle_max=math.pi - increment,
-        angle_increment=increment,
-        range_min=0.1,
-        range_max=10.0,
-        ranges=np.full(beams, np.inf, np.float32),
-    )
+    lidar = LidarParams()
+    return lidar.to_laserscan("r1", seq, stamp, np.full(lidar.beams, np.inf, np.float32))
 
 
 @pytest.mark.timeout(30)
