@@ -41,6 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 ZENOH_DIR = ROOT / "deploy" / "zenoh"
 ROUTER_SECURE = ZENOH_DIR / "router-secure.json5"
 MAKE_CREDENTIALS = ZENOH_DIR / "make-credentials.sh"
+MAKE_CERTS = ZENOH_DIR / "make-certs.sh"
 SHIPPED_ROBOTS = ("r1", "r2", "r3")
 # The users make-credentials.sh issues besides the robots: services, operators, mesh, sim.
 OTHER_USERS = ("costmap", "waypoint", "inference", "worker", "ops", "router", "sim")
@@ -341,6 +342,17 @@ needs_bash = pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash
 
 
 def make_credentials(out: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    """make-credentials.sh into `out`, after make-certs.sh made the router's certificate
+    there (for a fleet of one: what is under test is the credentials script)."""
+    if not (out / "tls" / "router.crt").exists():
+        certs = subprocess.run(
+            ["bash", str(MAKE_CERTS), "-o", str(out), "1"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+            check=False,
+        )
+        assert certs.returncode == 0, certs.stderr
     return subprocess.run(
         ["bash", str(MAKE_CREDENTIALS), "-o", str(out), *args],
         capture_output=True,
@@ -362,7 +374,8 @@ def test_the_shipped_router_secure_is_what_the_script_generates(tmp_path):
 
 @needs_bash
 def test_generated_credentials_work_and_survive_adding_a_robot(tmp_path):
-    result = make_credentials(tmp_path, "-d", str(tmp_path / "credentials.txt"), "2")
+    dictionary, tls = str(tmp_path / "credentials.txt"), str(tmp_path / "tls")
+    result = make_credentials(tmp_path, "-d", dictionary, "-m", tls, "2")
     assert result.returncode == 0, result.stderr
     first = read_credentials(tmp_path / "credentials.txt")
     assert set(first) == {"r1", "r2", *OTHER_USERS}
@@ -371,14 +384,15 @@ def test_generated_credentials_work_and_survive_adding_a_robot(tmp_path):
     assert os.stat(tmp_path / "credentials.txt").st_mode & 0o077 == 0
     assert set(json5.loads((tmp_path / "clients" / "r1.json5").read_text())) >= {"transport"}
 
-    result = make_credentials(tmp_path, "-d", str(tmp_path / "credentials.txt"), "r1", "r2", "x9")
+    result = make_credentials(tmp_path, "-d", dictionary, "-m", tls, "r1", "r2", "x9")
     assert result.returncode == 0, result.stderr
     second = read_credentials(tmp_path / "credentials.txt")
     assert {user: second[user] for user in first} == first, "existing users keep passwords"
     assert "x9" in second
 
-    # The generated router config, credentials and client config work together, for x9 too.
-    endpoint = loopback_endpoint()
+    # The generated router config, credentials and client config work together over TLS,
+    # for x9 too.
+    endpoint = loopback_endpoint().replace("tcp/", "tls/")
     config = zenoh.Config.from_file(str(tmp_path / "router-secure.json5"))
     config.insert_json5("listen/endpoints", json.dumps([endpoint]))
     with zenoh.open(config), ExitStack() as stack:
@@ -403,6 +417,19 @@ def test_the_script_rejects_unusable_robot_ids(tmp_path, ids):
     result = make_credentials(tmp_path, *ids)
     assert result.returncode == 2
     assert "error" in result.stderr
+    assert not (tmp_path / "credentials.txt").exists()
+
+
+@needs_bash
+def test_the_script_needs_the_router_certificate(tmp_path):
+    result = subprocess.run(
+        ["bash", str(MAKE_CREDENTIALS), "-o", str(tmp_path), "2"],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=False,
+    )
+    assert result.returncode == 2 and "run make-certs.sh first" in result.stderr
     assert not (tmp_path / "credentials.txt").exists()
 
 

@@ -2,15 +2,18 @@
 local process, with the compose file's own command and environment, and two simulated robots
 that must reach their goals.
 
-What is translated, and nothing else: endpoints naming a compose service (tcp/router:7447)
-point at 127.0.0.1 on a free port; container paths of the Zenoh configs and the policy map
-to the files that the compose mounts or the Dockerfile copies; the eclipse/zenoh router is
-replaced by the project's Python router (`sacplanner router`) loaded with the same config
-file; each sim-robot replica gets its own HOSTNAME, as Docker gives each container. Services
-are stopped with the compose stop signals (SIGTERM; SIGINT for the robots).
+What is translated, and nothing else: endpoints naming a compose service (tcp/router:7447,
+tls/router:7447) or the container itself (127.0.0.1:7447, localhost:7447) point at
+127.0.0.1 on a free port, with their protocol kept; container paths of the Zenoh configs
+and the policy map to the files that the compose mounts or the Dockerfile copies, inside
+the Zenoh configs too (certificates, credentials: a copy of the config is written); the
+router listens on the free port; each sim-robot replica gets its own HOSTNAME, as Docker
+gives each container. Services are stopped with the compose stop signals (SIGTERM; SIGINT
+for the robots).
 
-The secure variant adds docker-compose.secure.yml, after running make-credentials.sh the
-way docs/deploy.md says (into a copy of deploy/zenoh, so no secret lands in the tree).
+The secure variants add docker-compose.mtls.yml (mutual TLS) or docker-compose.secure.yml
+(user/password over TLS), after running make-certs.sh (and make-credentials.sh) the way
+docs/deploy.md says (into a copy of deploy/zenoh, so no secret lands in the tree).
 The inference service runs the compose default planner (sac, the shipped policy) when the
 policy file is there, else SACP_PLANNER=sp; either way it also loads dwa and sp, and the
 robots drive with sp, which they choose at run time (SACP_PLANNER of the agent, added to
@@ -40,11 +43,11 @@ from test_deploy_compose import (
     COMPOSE,
     DEPLOY,
     EDGE_SERVICES,
+    MTLS,
     ROUTER,
     SECURE,
     SIM,
     WORKERS,
-    ZENOH_IMAGE,
     bind_mounts,
     host_path,
     image_env,
@@ -92,14 +95,41 @@ class LocalStack:
     processes: list[Process] = field(default_factory=list)
 
     @property
+    def protocol(self) -> str:
+        """tcp, or tls where the router's config listens on tls/."""
+        router = self.model["services"][ROUTER]
+        config = host_path(router["environment"]["SACP_ZENOH__CONFIG_FILE"], self.mounts(router))
+        (listen,) = json.loads(zenoh.Config.from_file(str(config)).get_json("listen/endpoints"))
+        return listen.split("/")[0]
+
+    @property
     def endpoint(self) -> str:
-        return f"tcp/127.0.0.1:{self.port}"
+        return f"{self.protocol}/127.0.0.1:{self.port}"
 
     # --- translation ----------------------------------------------------------------------
 
     def rewrite_endpoints(self, text: str, endpoint: str | None = None) -> str:
-        names = "|".join(map(re.escape, self.model["services"]))
-        return re.sub(rf"\btcp/(?:{names}):\d+", endpoint or self.endpoint, text)
+        names = "|".join(map(re.escape, [*self.model["services"], "localhost", "127.0.0.1"]))
+        address = (endpoint or self.endpoint).split("/", 1)[1]
+        return re.sub(rf"\b(tcp|tls|quic)/(?:{names}):\d+", rf"\1/{address}", text)
+
+    def localized(self, path: Path, mounts: list[tuple[Path, Any]]) -> Path:
+        """`path`, or a copy in the workdir where the config names mounted container paths
+        (certificates, credentials), with the host paths instead."""
+        text = original = path.read_text()
+        for host, target in mounts:
+            text = text.replace(f'"{target}"', f'"{host}"').replace(f'"{target}/', f'"{host}/')
+        if text == original:
+            return path
+        copy = self.workdir / f"{len(list(self.workdir.glob('*.json5')))}-{path.name}"
+        copy.write_text(text)
+        return copy
+
+    def container_path(self, value: str, service: dict[str, Any]) -> str:
+        """The host file of a container path of the service (a config file localized)."""
+        mounts = self.mounts(service)
+        path = host_path(value, mounts)
+        return str(self.localized(path, mounts) if path.suffix == ".json5" else path)
 
     def mounts(self, service: dict[str, Any]) -> list[tuple[Path, Any]]:
         zenoh_dir = (DEPLOY / "zenoh").resolve()
@@ -119,7 +149,7 @@ class LocalStack:
             if key == "PATH":
                 continue
             if key.endswith(("CONFIG_FILE", "_PATH")) and value.startswith("/"):
-                value = str(host_path(value, self.mounts(service)))
+                value = self.container_path(value, service)
             env[key] = self.rewrite_endpoints(str(value), endpoint)
         return env
 
@@ -143,24 +173,12 @@ class LocalStack:
         return process
 
     def start_router(self, listen: str | None = None, connect: str | None = None) -> Process:
-        """The router; `listen`/`connect` make a second router of a mesh."""
+        """The router service; `listen`/`connect` make a second router of a mesh."""
         router = self.model["services"][ROUTER]
-        assert router["image"] == ZENOH_IMAGE
-        flag, container_path = router["command"]
-        assert flag == "-c"
-        mounts = self.mounts(router)
-        config = host_path(container_path, mounts)
-        text = config.read_text()
-        for host, target in mounts:  # paths inside the config (credentials) as mounted
-            text = text.replace(f'"{target}/', f'"{host}/')
-        if text != config.read_text():
-            config = self.workdir / config.name
-            config.write_text(text)
-        env = {k: v for k, v in os.environ.items() if not k.startswith("SACP_")}
-        env["SACP_ZENOH__CONFIG_FILE"] = str(config)
+        argv = [str(SACPLANNER), *service_argv(router), "--listen", listen or self.endpoint]
+        env = self.environment(ROUTER, "smoke-router")
         if connect is not None:
             env["SACP_ZENOH__CONNECT"] = connect
-        argv = [str(SACPLANNER), "router", "--listen", listen or self.endpoint]
         return self.spawn(f"{ROUTER}-{'b' if listen else 'a'}", argv, env, signal.SIGTERM)
 
     def start_service(self, name: str, endpoint: str | None = None, replica: int = 1) -> Process:
@@ -179,10 +197,17 @@ class LocalStack:
 
     def healthcheck(self, name: str, endpoint: str | None = None) -> int:
         """Run the service's compose healthcheck in its environment; the exit code."""
-        test = self.model["services"][name]["healthcheck"]["test"]
+        service = self.model["services"][name]
+        test = service["healthcheck"]["test"]
         assert test[0] == "CMD"
+        argv = [
+            self.container_path(word, service)
+            if word.startswith("/")
+            else self.rewrite_endpoints(word, endpoint)
+            for word in test[2:]
+        ]
         result = subprocess.run(
-            [str(SACPLANNER), *test[2:]],
+            [str(SACPLANNER), *argv],
             env=self.environment(name, f"smoke-{name}-health", endpoint),
             cwd=self.workdir,
             capture_output=True,
@@ -257,45 +282,68 @@ def planner_env() -> dict[str, str]:
     return {} if policy.is_file() else {"SACP_PLANNER": "sp"}
 
 
-@pytest.fixture
-def secure_zenoh_dir(tmp_path) -> Path:
-    """A copy of deploy/zenoh after `make-credentials.sh 3`, as an operator would run it."""
-    zenoh_dir = tmp_path / "zenoh"
-    shutil.copytree(DEPLOY / "zenoh", zenoh_dir, ignore=shutil.ignore_patterns("clients"))
-    (zenoh_dir / "credentials.txt").unlink(missing_ok=True)
+def run_script(zenoh_dir: Path, script: str, *args: str) -> None:
     result = subprocess.run(
-        ["bash", str(zenoh_dir / "make-credentials.sh"), "3"],
+        ["bash", str(zenoh_dir / script), *args],
         capture_output=True,
         text=True,
-        timeout=30,
+        timeout=60,
         check=False,
     )
     assert result.returncode == 0, result.stderr
-    assert (zenoh_dir / "router-secure.json5").read_text() == (
-        DEPLOY / "zenoh" / "router-secure.json5"
+
+
+@pytest.fixture
+def mtls_zenoh_dir(tmp_path) -> Path:
+    """A copy of deploy/zenoh after `make-certs.sh 3`, as an operator would run it."""
+    zenoh_dir = tmp_path / "zenoh"
+    shutil.copytree(DEPLOY / "zenoh", zenoh_dir, ignore=shutil.ignore_patterns("clients", "tls"))
+    run_script(zenoh_dir, "make-certs.sh", "3")
+    assert (zenoh_dir / "router-mtls.json5").read_text() == (
+        DEPLOY / "zenoh" / "router-mtls.json5"
     ).read_text()
     return zenoh_dir
 
 
-def observer_config(stack: LocalStack, secure: bool) -> zenoh.Config:
-    if secure:  # an operator's read-only tools: user ops
-        config = zenoh.Config.from_file(str(stack.zenoh_dir / "clients" / "ops.json5"))
-    else:
-        config = zenoh.Config.from_file(str(stack.zenoh_dir / "client.json5"))
+@pytest.fixture
+def secure_zenoh_dir(mtls_zenoh_dir) -> Path:
+    """The same after `make-credentials.sh 3` as well (the router's certificate is needed)."""
+    (mtls_zenoh_dir / "credentials.txt").unlink(missing_ok=True)
+    run_script(mtls_zenoh_dir, "make-credentials.sh", "3")
+    assert (mtls_zenoh_dir / "router-secure.json5").read_text() == (
+        DEPLOY / "zenoh" / "router-secure.json5"
+    ).read_text()
+    return mtls_zenoh_dir
+
+
+def observer_config(stack: LocalStack, mode: str = "insecure") -> zenoh.Config:
+    """An operator's read-only tools: user (or certificate) ops in the secure modes."""
+    zenoh_dir = stack.zenoh_dir
+    tls = [
+        (zenoh_dir / "tls" / "ca.crt", "/etc/sacplanner/tls/ca.crt"),
+        (zenoh_dir / "tls" / "ops.crt", "/etc/sacplanner/tls/client.crt"),
+        (zenoh_dir / "tls" / "ops.key", "/etc/sacplanner/tls/client.key"),
+    ]
+    path = {
+        "insecure": zenoh_dir / "client.json5",
+        "secure": zenoh_dir / "clients" / "ops.json5",
+        "mtls": zenoh_dir / "client-mtls.json5",
+    }[mode]
+    config = zenoh.Config.from_file(str(stack.localized(path, tls)))
     config.insert_json5("connect/endpoints", json.dumps([stack.endpoint]))
     return config
 
 
-def run_stack(model: dict[str, Any], workdir: Path, zenoh_dir: Path, secure: bool) -> None:
+def run_stack(model: dict[str, Any], workdir: Path, zenoh_dir: Path, mode: str) -> None:
     stack = LocalStack(model, workdir, zenoh_dir)
     try:
         stack.start_router()
-        if not secure:  # control: the health check fails while no service serves
-            assert stack.healthcheck("costmap") == 1
+        stack.wait_healthy((ROUTER,), HEALTHY_WITHIN_S)
+        assert stack.healthcheck("costmap") == 1, "no service serves yet"
         services = {name: stack.start_service(name) for name in EDGE_SERVICES}
         stack.wait_healthy(EDGE_SERVICES, HEALTHY_WITHIN_S)
 
-        with zenoh.open(observer_config(stack, secure)) as observer:
+        with zenoh.open(observer_config(stack, mode)) as observer:
             watch = StatusWatch(observer)
             robots = {host: stack.start_robot(host) for host in ROBOT_HOSTS}
             robot_ids = {f"sim-{host}" for host in ROBOT_HOSTS}
@@ -324,14 +372,17 @@ def run_stack(model: dict[str, Any], workdir: Path, zenoh_dir: Path, secure: boo
 
 def test_the_compose_stack_drives_two_sim_robots_to_their_goals(tmp_path):
     model = load_compose(COMPOSE, env=planner_env())
-    run_stack(model, tmp_path, DEPLOY / "zenoh", secure=False)
+    run_stack(model, tmp_path, DEPLOY / "zenoh", "insecure")
 
 
-@pytest.mark.skipif(shutil.which("bash") is None, reason="make-credentials.sh needs bash")
+def test_the_mtls_compose_stack_drives_two_sim_robots_to_their_goals(tmp_path, mtls_zenoh_dir):
+    model = load_compose(COMPOSE, MTLS, env=planner_env())
+    run_stack(model, tmp_path, mtls_zenoh_dir, "mtls")
+
+
 def test_the_secure_compose_stack_drives_two_sim_robots_to_their_goals(tmp_path, secure_zenoh_dir):
     model = load_compose(COMPOSE, SECURE, env=planner_env())
-    assert model["services"][ROUTER]["command"][-1].endswith("router-secure.json5")
-    run_stack(model, tmp_path, secure_zenoh_dir, secure=True)
+    run_stack(model, tmp_path, secure_zenoh_dir, "secure")
 
 
 def test_two_inference_replicas_behind_a_second_router_of_a_mesh(tmp_path):
@@ -349,7 +400,7 @@ def test_two_inference_replicas_behind_a_second_router_of_a_mesh(tmp_path):
         for name in ("costmap", "waypoint"):
             stack.start_service(name)
         stack.wait_healthy(EDGE_SERVICES, HEALTHY_WITHIN_S)
-        with zenoh.open(observer_config(stack, secure=False)) as observer:
+        with zenoh.open(observer_config(stack)) as observer:
             replies = observer.get(keys.service_health_wildcard("inference"), timeout=5.0)
             instances = {str(reply.ok.key_expr) for reply in replies if reply.ok is not None}
             assert len(instances) == 2, instances
@@ -369,17 +420,18 @@ def test_two_inference_replicas_behind_a_second_router_of_a_mesh(tmp_path):
         stack.kill_all()
 
 
-def run_workers(model: dict[str, Any], workdir: Path, zenoh_dir: Path, secure: bool) -> None:
+def run_workers(model: dict[str, Any], workdir: Path, zenoh_dir: Path, mode: str) -> None:
     """`--profile workers up -d router edge --scale edge=2`: two pipeline workers, each robot
     served by exactly one of them, both robots at their goals."""
     stack = LocalStack(model, workdir, zenoh_dir)
     try:
         stack.start_router()
+        stack.wait_healthy((ROUTER,), HEALTHY_WITHIN_S)
         assert stack.healthcheck(WORKERS) == 1, "no worker serves yet"
         workers = [stack.start_service(WORKERS, replica=i) for i in (1, 2)]
         stack.wait_healthy((WORKERS,), HEALTHY_WITHIN_S)
         robot_ids = {f"sim-{host}" for host in ROBOT_HOSTS}
-        with zenoh.open(observer_config(stack, secure)) as observer:
+        with zenoh.open(observer_config(stack, mode)) as observer:
             watch = StatusWatch(observer)
             robots = [stack.start_robot(host) for host in ROBOT_HOSTS]
             reached = watch.wait_all(robot_ids, "goal_reached", GOAL_WITHIN_S)
@@ -399,10 +451,9 @@ def run_workers(model: dict[str, Any], workdir: Path, zenoh_dir: Path, secure: b
 
 
 def test_two_replicas_of_the_workers_service_share_two_sim_robots(tmp_path):
-    run_workers(load_compose(COMPOSE, env=planner_env()), tmp_path, DEPLOY / "zenoh", False)
+    run_workers(load_compose(COMPOSE, env=planner_env()), tmp_path, DEPLOY / "zenoh", "insecure")
 
 
-@pytest.mark.skipif(shutil.which("bash") is None, reason="make-credentials.sh needs bash")
 def test_the_secure_workers_share_two_sim_robots(tmp_path, secure_zenoh_dir):
     model = load_compose(COMPOSE, SECURE, env=planner_env())
-    run_workers(model, tmp_path, secure_zenoh_dir, secure=True)
+    run_workers(model, tmp_path, secure_zenoh_dir, "secure")
