@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
-from edgeutil import router_in_thread, worker_in_thread
+from edgeutil import edge_in_thread, router_in_thread, worker_in_thread
 from netutil import loopback_endpoint
 from waiting import wait_for
 
@@ -145,9 +145,15 @@ class Rig:
 
 @contextmanager
 def rig(
-    tmp_path, grid: OccupancyGrid | None, start, goal, goals: GoalParams | None = None
+    tmp_path,
+    grid: OccupancyGrid | None,
+    start,
+    goal,
+    goals: GoalParams | None = None,
+    edge: str = "worker",
 ) -> Iterator[Rig]:
-    """A router, one pipeline worker (SP planner; `grid` its static map), a simulated
+    """A router, the edge (SP planner; `grid` its static map): one pipeline worker, or
+    with `edge="services"` the costmap, waypoint and inference services apart; a simulated
     robot in `grid` (or the open room) with its agent, and a watcher."""
     endpoint = loopback_endpoint()
     settings = EdgeSettings(
@@ -161,7 +167,8 @@ def rig(
     watched = Watched()
     with ExitStack() as stack:
         stack.enter_context(router_in_thread(endpoint))
-        stack.enter_context(worker_in_thread(settings))
+        serving = worker_in_thread(settings) if edge == "worker" else edge_in_thread(settings)
+        stack.enter_context(serving)
         if grid is not None:
             world = SimWorld(World(grid.copy()), {"r1": (start, GoalPose(*goal))}, grid)
         else:
@@ -208,13 +215,14 @@ def room_with_a_wall() -> OccupancyGrid:
 
 
 @pytest.mark.timeout(90)
+@pytest.mark.parametrize("edge", ["worker", "services"])
 def test_facing_a_wall_the_shields_refusals_reach_the_edge_are_no_progress_and_it_recovers(
-    tmp_path,
+    tmp_path, edge
 ):
     # A progress timeout far beyond the test: only the refusals counted can make it stuck.
     goals = GoalParams(progress=ProgressParams(progress_timeout_s=600.0))
     start, goal = (3.66, 2.0, 0.0), (1.5, 2.0, math.pi)  # 3 cm from the wall, goal behind
-    with rig(tmp_path, room_with_a_wall(), start, goal, goals) as r:
+    with rig(tmp_path, room_with_a_wall(), start, goal, goals, edge) as r:
         w = r.watched
         assert wait_for(lambda: "reached" in w.outcomes(), 60, 0.2), (w.outcomes(), r.agent.state)
         with w.lock:
