@@ -195,7 +195,7 @@ def test_one_robots_new_goal_does_not_change_the_others_plan(router):
 
 SUBSCRIBED = {
     "costmap": ["odom", "scan"],
-    "waypoint": ["goal", "costmap"],
+    "waypoint": ["goal", "cancel", "costmap", "odom"],
     "inference": ["costmap", "waypoint", "planner"],
 }
 
