@@ -6,6 +6,8 @@
 #   docker compose -f deploy/docker-compose.yml --profile workers up -d router edge --scale edge=2
 #                                        # pipeline workers sharing the robots, instead of the
 #                                        # three services
+#   docker compose -f deploy/docker-compose.yml --profile monitoring up -d
+#                                        # + Prometheus and Grafana (http://127.0.0.1:3000)
 #
 # This file runs the INSECURE router (deploy/zenoh/router.json5, plain tcp/): for a lab or an
 # isolated robot network. On any other network add docker-compose.mtls.yml (mutual TLS, the
@@ -15,17 +17,15 @@
 # as Zenoh clients over the internal network `edge` (no published ports, no way out). Every
 # container runs as user 10001 on a read-only root filesystem (a tmpfs on /tmp), with no
 # capabilities and bounded CPU, memory and processes; variables: deploy/.env.example.
+# Every SACPlanner service serves Prometheus metrics on 9464 inside `edge` (not published);
+# the monitoring profile's Prometheus scrapes them and Grafana, on 127.0.0.1 only, shows them.
 
 name: sacplanner
 
-x-hardened: &hardened
-  image: ${SACP_IMAGE:-sacplanner-edge:0.1.0}
-  build:
-    context: ..
-    dockerfile: deploy/Dockerfile
+# What every container has, the official monitoring images included.
+x-locked: &locked
   init: true
   restart: unless-stopped
-  user: "10001:10001"
   read_only: true
   tmpfs: ["/tmp:size=64m,mode=1777"]
   cap_drop: [ALL]
@@ -34,6 +34,14 @@ x-hardened: &hardened
   logging:
     driver: json-file
     options: { max-size: "10m", max-file: "3" }
+
+x-hardened: &hardened
+  <<: *locked
+  image: ${SACP_IMAGE:-sacplanner-edge:0.1.0}
+  build:
+    context: ..
+    dockerfile: deploy/Dockerfile
+  user: "10001:10001"
 
 x-sacplanner: &sacplanner
   <<: *hardened
@@ -85,6 +93,8 @@ services:
       SACP_ZENOH__CONNECT: tcp/router:7447
       SACP_ZENOH__CONFIG_FILE: /etc/sacplanner/zenoh/client.json5
       SACP_KEY_PREFIX: ${SACP_KEY_PREFIX:-sacp}
+      SACP_METRICS__PORT: "9464"
+      SACP_METRICS__ADDR: 0.0.0.0
     healthcheck:
       <<: *healthcheck
       test: ["CMD", "sacplanner", "health", "--service", "costmap", "--timeout", "5"]
@@ -97,6 +107,8 @@ services:
       SACP_ZENOH__CONNECT: tcp/router:7447
       SACP_ZENOH__CONFIG_FILE: /etc/sacplanner/zenoh/client.json5
       SACP_KEY_PREFIX: ${SACP_KEY_PREFIX:-sacp}
+      SACP_METRICS__PORT: "9464"
+      SACP_METRICS__ADDR: 0.0.0.0
     healthcheck:
       <<: *healthcheck
       test: ["CMD", "sacplanner", "health", "--service", "waypoint", "--timeout", "5"]
@@ -109,6 +121,8 @@ services:
       SACP_ZENOH__CONNECT: tcp/router:7447
       SACP_ZENOH__CONFIG_FILE: /etc/sacplanner/zenoh/client.json5
       SACP_KEY_PREFIX: ${SACP_KEY_PREFIX:-sacp}
+      SACP_METRICS__PORT: "9464"
+      SACP_METRICS__ADDR: 0.0.0.0
       # Default local planner: sac (the shipped policy), dwa or sp.
       SACP_PLANNER: ${SACP_PLANNER:-sac}
       SACP_BATCH_WINDOW_MS: ${SACP_BATCH_WINDOW_MS:-2}
@@ -132,6 +146,8 @@ services:
       SACP_ZENOH__CONNECT: tcp/router:7447
       SACP_ZENOH__CONFIG_FILE: /etc/sacplanner/zenoh/client.json5
       SACP_KEY_PREFIX: ${SACP_KEY_PREFIX:-sacp}
+      SACP_METRICS__PORT: "9464"
+      SACP_METRICS__ADDR: 0.0.0.0
       SACP_PLANNER: ${SACP_PLANNER:-sac}
     # One worker plans on one core (torch on one thread): the limit is that core.
     deploy:
@@ -159,11 +175,69 @@ services:
       SACP_ZENOH__CONNECT: tcp/router:7447
       SACP_ZENOH__CONFIG_FILE: /etc/sacplanner/zenoh/client.json5
       SACP_KEY_PREFIX: ${SACP_KEY_PREFIX:-sacp}
+      SACP_METRICS__PORT: "9464"
+      SACP_METRICS__ADDR: 0.0.0.0
       SACP_CONNECT_TIMEOUT_S: "60"
     # Ctrl-C semantics: the agent stops its robot and prints its JSON summary.
     stop_signal: SIGINT
     healthcheck:
       disable: true
+
+  # Monitoring: `--profile monitoring up -d`. Prometheus (deploy/prometheus/prometheus.yml)
+  # scrapes every SACPlanner container on the internal network; Grafana shows the fleet
+  # dashboard (deploy/grafana) on 127.0.0.1 only, anonymous viewers read-only.
+  prometheus:
+    <<: *locked
+    image: prom/prometheus:v3.5.0
+    profiles: [monitoring]
+    user: "65534:65534"
+    command: ["--config.file=/etc/prometheus/prometheus.yml", "--storage.tsdb.path=/prometheus",
+              "--storage.tsdb.retention.time=7d"]
+    volumes:
+      - type: bind
+        source: ./prometheus/prometheus.yml
+        target: /etc/prometheus/prometheus.yml
+        read_only: true
+        bind: { create_host_path: false }
+      - prometheus-data:/prometheus
+    networks: [edge, monitoring]
+    deploy:
+      resources:
+        limits: { cpus: "0.5", memory: 512m }
+
+  grafana:
+    <<: *locked
+    image: grafana/grafana:12.1.0
+    profiles: [monitoring]
+    user: "472:0"
+    depends_on: [prometheus]
+    environment:
+      GF_AUTH_ANONYMOUS_ENABLED: "true"
+      GF_AUTH_ANONYMOUS_ORG_ROLE: Viewer
+      GF_USERS_ALLOW_SIGN_UP: "false"
+      GF_DASHBOARDS_DEFAULT_HOME_DASHBOARD_PATH: /var/lib/grafana/dashboards/sacplanner-fleet.json
+    volumes:
+      - type: bind
+        source: ./grafana/provisioning
+        target: /etc/grafana/provisioning
+        read_only: true
+        bind: { create_host_path: false }
+      - type: bind
+        source: ./grafana/dashboards
+        target: /var/lib/grafana/dashboards
+        read_only: true
+        bind: { create_host_path: false }
+      - grafana-data:/var/lib/grafana
+    ports:
+      - "127.0.0.1:${SACP_GRAFANA_PORT:-3000}:3000/tcp"
+    networks: [monitoring]
+    deploy:
+      resources:
+        limits: { cpus: "0.5", memory: 512m }
+
+volumes:
+  prometheus-data:
+  grafana-data:
 
 networks:
   # The services' network: internal, so nothing on it is reachable from outside (and nothing
@@ -172,4 +246,7 @@ networks:
     driver: bridge
     internal: true
   robots:
+    driver: bridge
+  # Prometheus to Grafana, and Grafana's published port (bound to 127.0.0.1).
+  monitoring:
     driver: bridge

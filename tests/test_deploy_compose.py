@@ -47,6 +47,7 @@ ROUTER = "router"
 SIM = "sim-robot"
 EDGE_SERVICES = tuple(SERVICE_NAMES)  # costmap, waypoint, inference: compose services too
 WORKERS = "edge"  # the pipeline workers' compose service (profile "workers")
+MONITORING = ("prometheus", "grafana")  # official images (profile "monitoring")
 IMAGE_ENTRYPOINT = ["sacplanner"]
 SAMPLE_HOSTNAME = "3f2a9c1d7e4b"  # what Docker sets HOSTNAME to: the short container id
 
@@ -308,8 +309,10 @@ def test_interpolation_follows_compose():
 
 
 def test_the_stack_is_a_router_the_three_services_and_the_sim_robots(compose):
-    assert set(compose["services"]) == {ROUTER, *EDGE_SERVICES, SIM, WORKERS}
+    assert set(compose["services"]) == {ROUTER, *EDGE_SERVICES, SIM, WORKERS, *MONITORING}
     assert compose["services"][SIM]["profiles"] == ["sim"]
+    for name in MONITORING:
+        assert compose["services"][name]["profiles"] == ["monitoring"], name
     assert compose["services"][WORKERS]["profiles"] == ["workers"], "not beside the services"
     for name in (ROUTER, *EDGE_SERVICES):
         assert "profiles" not in compose["services"][name], f"{name} must start by default"
@@ -530,7 +533,9 @@ def test_the_sim_robot_needs_no_health_check_but_a_healthy_inference(compose):
 
 def test_only_the_router_publishes_a_port_and_only_7447(compose):
     for name, service in compose["services"].items():
-        if name != ROUTER:
+        if name == "grafana":  # the operators' page: on the edge box itself only
+            assert all(port.startswith("127.0.0.1:") for port in service["ports"])
+        elif name != ROUTER:
             assert "ports" not in service, f"{name} must not be reachable from outside"
     (port,) = compose["services"][ROUTER]["ports"]
     assert port.endswith(":7447/tcp")
