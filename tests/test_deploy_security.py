@@ -328,6 +328,24 @@ def test_a_worker_reads_scans_answers_with_commands_and_refusals_and_sees_other_
     assert tokens.get(timeout=WAIT_S) == keys.service_alive_key("worker", "w2")
 
 
+def test_goal_results_reach_their_robot_and_cancels_come_from_it_or_ops_only(login):
+    result = keys.robot_key("r1", Topic.GOAL_RESULT)
+    for edge in ("worker", "waypoint"):  # the edge of either deployment tells the verdict
+        assert put_until(login(edge), result, Inbox(login("r1"), result)), edge
+    cancel = keys.robot_key("r1", Topic.CANCEL)
+    edges = [Inbox(login(e), keys.robot_wildcard(Topic.CANCEL)) for e in ("worker", "waypoint")]
+    robot = Inbox(login("r1"), cancel)
+    assert put_until(login("ops"), cancel, *edges, robot)  # an operator's cancel
+    own = keys.robot_key("r2", Topic.CANCEL)
+    assert put_until(login("r2"), own, *edges)  # a robot's own
+    # Another robot may neither cancel r1's goal nor tell r1 a verdict.
+    told = Inbox(login("r1"), result)
+    put_for(login("r2"), cancel)
+    put_for(login("r2"), result, 0.7)
+    assert robot.received(DENIED) == set() and told.received(DENIED) == set()
+    assert all(cancel not in e.received(DENIED) for e in edges)
+
+
 def test_the_sim_user_acts_only_as_sim_robots(login):
     costmap = Inbox(login("costmap"), keys.robot_wildcard(Topic.SCAN))
     sim = login("sim")
