@@ -5,8 +5,9 @@ record's ``extra``, else null), ``event`` (the record's ``extra`` event name, el
 message) and ``fields`` (the logger, the message when an event name was given, the
 record's ``extra`` fields, an exception's traceback, the count of repeats left out).
 
-Repeated warnings are throttled: the same warning (logger, message template, robot) is
-written at most once per `THROTTLE_S`; the next one written says how many were left out.
+Repeated warnings are throttled: the same warning (logger, message template, robot_id and
+event when given, and the first argument: most often whom it is about) is written at most
+once per `THROTTLE_S`; the next one written says how many were left out.
 The format is also read from SACP_LOG_FORMAT, so the processes a command starts (pipeline
 workers) log as it does.
 """
@@ -44,7 +45,14 @@ class RepeatThrottle(logging.Filter):
     def filter(self, record: logging.LogRecord) -> bool:
         if record.levelno < logging.WARNING:
             return True
-        key = (record.name, str(record.msg), getattr(record, "robot_id", None))
+        subject = record.args[0] if isinstance(record.args, tuple) and record.args else None
+        key = (
+            record.name,
+            str(record.msg),
+            getattr(record, "robot_id", None),
+            getattr(record, "event", None),
+            str(subject),
+        )
         now = self.clock()
         with self._lock:
             written_at, left_out = self._last.get(key, (-float("inf"), 0))

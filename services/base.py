@@ -432,6 +432,7 @@ class ZenohService(ABC):
                 field,
                 reason,
                 n,
+                extra={"robot_id": robot_id, "event": f"rejected {label}"},
             )
 
     # --- robots ----------------------------------------------------------------------------

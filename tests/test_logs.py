@@ -70,8 +70,8 @@ def test_repeated_warnings_are_written_once_a_period_with_the_count_left_out():
     now = [0.0]
     throttle = RepeatThrottle(period_s=1.0, clock=lambda: now[0])
 
-    def record(msg: str, level: int = logging.WARNING, robot: str | None = "r1"):
-        rec = logging.LogRecord("x", level, __file__, 1, msg, (), None)
+    def record(msg: str, level: int = logging.WARNING, robot: str | None = "r1", args=("a",)):
+        rec = logging.LogRecord("x", level, __file__, 1, msg, args, None)
         if robot:
             rec.robot_id = robot
         return rec
@@ -80,6 +80,7 @@ def test_repeated_warnings_are_written_once_a_period_with_the_count_left_out():
     assert not any(throttle.filter(record("dropped %s")) for _ in range(5))
     assert throttle.filter(record("dropped %s", robot="r2"))  # another robot: its own
     assert throttle.filter(record("other %s"))  # another message: its own
+    assert throttle.filter(record("dropped %s", robot=None, args=("b",)))  # another subject
     assert all(throttle.filter(record("dropped %s", logging.INFO)) for _ in range(3))
     now[0] = 1.5
     again = record("dropped %s")
