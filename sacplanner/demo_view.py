@@ -1,56 +1,12 @@
-"""What ``sacplanner demo`` shows: a live fleet table fed by the robots' Status messages,
-the final outcome table, and trajectory pictures."""
+"""What ``sacplanner demo`` shows at the end: the outcome table and trajectory pictures (its
+live table is `sacplanner top`'s)."""
 
 from __future__ import annotations
 
-import threading
-import time
 from pathlib import Path
 
 import numpy as np
 from rich.table import Table
-
-from common import codec, keys
-from common.messages import Status
-
-
-class FleetStatus:
-    """Latest Status of every robot, from ``sacp/robot/*/status`` (a Zenoh subscriber)."""
-
-    def __init__(self, session):
-        self._lock = threading.Lock()
-        self.latest: dict[str, tuple[Status, float]] = {}
-        self.rejected = 0
-        self._sub = session.declare_subscriber(
-            keys.robot_wildcard(keys.Topic.STATUS), self._on_status
-        )
-
-    def _on_status(self, sample) -> None:
-        try:
-            status = codec.decode(sample.payload, Status)
-        except codec.MessageError:
-            self.rejected += 1
-            return
-        with self._lock:
-            self.latest[status.robot_id] = (status, time.monotonic())
-
-    def snapshot(self) -> dict[str, tuple[Status, float]]:
-        with self._lock:
-            return dict(self.latest)
-
-    def close(self) -> None:
-        self._sub.undeclare()
-
-    def table(self, title: str) -> Table:
-        t = Table(title=title)
-        for col in ("robot", "state", "to goal (m)", "command age (ms)", "detail", "seen"):
-            t.add_column(col, justify="right")
-        now = time.monotonic()
-        for rid, (s, seen) in sorted(self.snapshot().items()):
-            age = "-" if s.command_age is None else f"{1000 * s.command_age:.0f}"
-            dist = "-" if s.distance_to_goal is None else f"{s.distance_to_goal:.2f}"
-            t.add_row(rid, s.state, dist, age, s.detail[:30], f"{now - seen:.1f}s ago")
-        return t
 
 
 def outcome_table(summaries: dict[str, dict]) -> Table:

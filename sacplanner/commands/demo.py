@@ -112,7 +112,9 @@ def _start_dashboard(
 def _run(args, edge_log, agent_log) -> int:
     from common.config import AgentZenohSettings
     from common.transport import open_session_retrying
-    from sacplanner.demo_view import FleetStatus, outcome_table, plot_fleet
+    from sacplanner.commands.top import robots_table
+    from sacplanner.demo_view import outcome_table, plot_fleet
+    from sacplanner.fleet_view import FleetView
 
     console = Console()
     try:
@@ -165,21 +167,22 @@ def _run(args, edge_log, agent_log) -> int:
     interrupted = False
     try:
         viewer = AgentZenohSettings(mode="client", connect=[endpoint])  # the edge routes for it
-        with open_session_retrying(viewer, timeout_s=30) as session:
-            status = FleetStatus(session)
-            with Live(status.table("fleet"), console=console, refresh_per_second=2) as live:
-                while fleet.poll() is None:
-                    time.sleep(POLL_S)
-                    live.update(status.table(f"fleet ({args.planner})"))
-                    snap = status.snapshot()
-                    if len(snap) == len(robots) and all(
-                        s.state == "goal_reached" for s, _ in snap.values()
-                    ):
-                        _stop(fleet)  # every robot is there: end the run early
-                    if edge.poll() is not None:
-                        console.print("[red]the edge exited; see edge.log[/red]")
-                        _stop(fleet)
-            status.close()
+        with (
+            open_session_retrying(viewer, timeout_s=30) as session,
+            FleetView(session) as view,
+            Live(robots_table({}, "robot", False), console=console, refresh_per_second=2) as live,
+        ):
+            while fleet.poll() is None:
+                time.sleep(POLL_S)
+                seen = view.robots()
+                live.update(robots_table(seen, "robot", False))
+                if len(seen) == len(robots) and all(
+                    r.status is not None and r.status.state == "goal_reached" for r in seen.values()
+                ):
+                    _stop(fleet)  # every robot is there: end the run early
+                if edge.poll() is not None:
+                    console.print("[red]the edge exited; see edge.log[/red]")
+                    _stop(fleet)
     except KeyboardInterrupt:
         interrupted = True
         _stop(fleet)
