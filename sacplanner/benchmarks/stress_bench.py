@@ -9,9 +9,10 @@ one impairment: an added round trip (split evenly over the two directions, with 
 split likewise) x a loss rate, plus the partition cells; every cell starts a fresh fleet.
 
 Each matrix runs once per ``--mitigations`` mode against an edge of its own: ``off`` (the
-agent's watchdog alone, the edge plans from the scanned pose) and ``on`` (the agent's
-latency guard, the edge's latency compensation). The clean cell of the first mode runs
-first: it is the baseline the time ratios are taken against.
+agent's watchdog alone, the edge plans from the scanned pose), ``guard`` (the agent's
+latency guard), ``compensation`` (the edge's latency compensation) or ``on`` (both); off and
+on by default. The clean cell of the first mode runs first: it is the baseline the time
+ratios are taken against.
 
 Per cell: goals reached, collisions, mean time to goal and its ratio to the baseline (per
 robot, mean over the robots that reached in both), the share of robot time stopped by the
@@ -46,7 +47,13 @@ from sacplanner.benchmarks.common import loopback_endpoint, machine
 DESCRIPTION = "fleet to goals through an impaired link: goals, collisions, time ratio, stops"
 
 SCENARIOS = ("c1", "c2", "c3", "c4", "open")
-MITIGATIONS = ("off", "on")
+# Mode -> (the agent's latency guard, the edge's latency compensation).
+MITIGATIONS = {
+    "off": (False, False),
+    "guard": (True, False),
+    "compensation": (False, True),
+    "on": (True, True),
+}
 STALL_MOVE_M = 0.05
 POLL_S = 0.25
 CLEARANCE_SAMPLE_S = 0.1  # trajectory points this far apart are checked for clearance
@@ -112,10 +119,11 @@ def add_arguments(parser) -> None:
     )
     parser.add_argument(
         "--mitigations",
-        type=_names(MITIGATIONS),
-        default=list(MITIGATIONS),
-        metavar="off,on",
-        help="off: watchdog alone; on: the agent's latency guard + the edge's compensation",
+        type=_names(tuple(MITIGATIONS)),
+        default=["off", "on"],
+        metavar="MODE,...",
+        help="off: the watchdog alone; guard: + the agent's latency guard; compensation: + the "
+        "edge's latency compensation; on: both",
     )
     parser.add_argument(
         "--scenarios", type=_names(SCENARIOS), default=list(SCENARIOS), metavar="c1,...,open"
@@ -227,10 +235,11 @@ def run(args) -> dict[str, Any]:
     baseline: dict[str, float] | None = None
     started = time.monotonic()
     for mitigation in args.mitigations:
-        with edge_serving(args.planner, mitigation == "on") as endpoint:
+        guard, compensation = MITIGATIONS[mitigation]
+        with edge_serving(args.planner, compensation) as endpoint:
             for index, cell in enumerate(cells):
                 _progress(f"[{mitigation}] cell {index + 1}/{len(cells)}: {cell.label()}")
-                robots, wall = drive_cell(endpoint, cell, mitigation == "on", args)
+                robots, wall = drive_cell(endpoint, cell, guard, args)
                 if baseline is None:  # the first mode's clean cell
                     baseline = {r["robot"]: r["time_s"] for r in robots if r["reached"]}
                 result = cell_figures(cell, mitigation, robots, baseline, wall)
@@ -292,9 +301,7 @@ def edge_serving(planner: str, compensation: bool) -> Iterator[str]:
 # -- one cell -------------------------------------------------------------------------------------
 
 
-def drive_cell(
-    endpoint: str, cell: Cell, mitigated: bool, args
-) -> tuple[list[dict[str, Any]], float]:
+def drive_cell(endpoint: str, cell: Cell, guard: bool, args) -> tuple[list[dict[str, Any]], float]:
     """A fresh fleet to its goals through a link impaired as `cell`: per robot figures."""
     from common.config import AgentZenohSettings
     from robot_agent.agent import AgentSettings, RobotAgent
@@ -311,7 +318,7 @@ def drive_cell(
         settings = AgentSettings(
             zenoh=AgentZenohSettings(connect=[link.endpoint]),
             planner=args.planner,
-            latency_guard=LatencyGuardSettings(enabled=mitigated),
+            latency_guard=LatencyGuardSettings(enabled=guard),
         )
         worlds = {}
         for scenario in args.scenarios:
@@ -535,7 +542,7 @@ def write_png(path: Path, figures: dict[str, Any]) -> None:
     import matplotlib.pyplot as plt
 
     cells = [c for c in figures["cells"] if not c["partition"]]
-    modes = sorted({c["mitigation"] for c in cells}, key=MITIGATIONS.index)
+    modes = sorted({c["mitigation"] for c in cells}, key=list(MITIGATIONS).index)
     delays = sorted({c["delay_ms"] for c in cells})
     losses = sorted({c["loss"] for c in cells})
     fig, axes = plt.subplots(
