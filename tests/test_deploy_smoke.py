@@ -7,9 +7,10 @@ tls/router:7447) or the container itself (127.0.0.1:7447, localhost:7447) point 
 127.0.0.1 on a free port, with their protocol kept; container paths of the Zenoh configs
 and the policy map to the files that the compose mounts or the Dockerfile copies, inside
 the Zenoh configs too (certificates, credentials: a copy of the config is written); the
-router listens on the free port; each sim-robot replica gets its own HOSTNAME, as Docker
-gives each container. Services are stopped with the compose stop signals (SIGTERM; SIGINT
-for the robots).
+router listens on the free port; a metrics endpoint (one port per container, each in its
+own network namespace) gets a free port on 127.0.0.1 of its own; each sim-robot replica
+gets its own HOSTNAME, as Docker gives each container. Services are stopped with the
+compose stop signals (SIGTERM; SIGINT for the robots).
 
 The secure variants add docker-compose.mtls.yml (mutual TLS) or docker-compose.secure.yml
 (user/password over TLS), after running make-certs.sh (and make-credentials.sh) the way
@@ -150,6 +151,10 @@ class LocalStack:
                 continue
             if key.endswith(("CONFIG_FILE", "_PATH")) and value.startswith("/"):
                 value = self.container_path(value, service)
+            elif key == "SACP_METRICS__PORT":
+                value = str(free_tcp_port())
+            elif key == "SACP_METRICS__ADDR":
+                value = "127.0.0.1"
             env[key] = self.rewrite_endpoints(str(value), endpoint)
         return env
 
@@ -251,13 +256,13 @@ class LocalStack:
 
 
 class StatusWatch:
-    """Latest Status state of each robot, as published on sacp/robot/*/status."""
+    """Latest Status state of each robot, as published on {prefix}/robot/*/status."""
 
-    def __init__(self, session: zenoh.Session):
+    def __init__(self, session: zenoh.Session, prefix: str = keys.DEFAULT_PREFIX):
         self.states: dict[str, str] = {}
         self._changed = threading.Condition()
         self.subscriber = session.declare_subscriber(
-            keys.robot_wildcard(Topic.STATUS), self._on_status
+            keys.robot_wildcard(Topic.STATUS, prefix=prefix), self._on_status
         )
 
     def _on_status(self, sample: zenoh.Sample) -> None:
