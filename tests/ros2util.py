@@ -114,24 +114,39 @@ class Edge:
         return time.monotonic()
 
 
+# The robot's topics as the agent's node names them by default (the test node is at /).
+ROBOT_TOPICS = {
+    "scan": "scan",
+    "odom": "odom",
+    "goal": "goal_pose",
+    "cmd_vel": "cmd_vel",
+    "status": "sacp_agent/status",
+}
 ScanFilter = Callable[[int, LaserScan], None]  # (scan number, message) -> edits it in place
 
 
 class RosRobot:
     """A ROS 2 robot played by `node`: a simulated robot behind scan, odom and cmd_vel."""
 
-    def __init__(self, node: Node, robot: SimRobot, scan_filter: ScanFilter | None = None):
+    def __init__(
+        self,
+        node: Node,
+        robot: SimRobot,
+        scan_filter: ScanFilter | None = None,
+        topics: Mapping[str, str] | None = None,
+    ):
         self.node, self.robot = node, robot
         self._filter = scan_filter
         self._lock = threading.Lock()
         self.twists: list[tuple[float, float, float]] = []  # (arrival, v, w)
         self.states: list[tuple[float, str]] = []  # (arrival, agent state)
-        self._scan_pub = node.create_publisher(LaserScan, "scan", qos_profile_sensor_data)
-        self._odom_pub = node.create_publisher(Odometry, "odom", 10)
-        self._goal_pub = node.create_publisher(PoseStamped, "goal_pose", 1)
-        node.create_subscription(TwistStamped, "cmd_vel", self._on_twist, 10)  # the default
+        t = {**ROBOT_TOPICS, **(topics or {})}
+        self._scan_pub = node.create_publisher(LaserScan, t["scan"], qos_profile_sensor_data)
+        self._odom_pub = node.create_publisher(Odometry, t["odom"], 10)
+        self._goal_pub = node.create_publisher(PoseStamped, t["goal"], 1)
+        node.create_subscription(TwistStamped, t["cmd_vel"], self._on_twist, 10)  # the default
         latched = QoSProfile(depth=10, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        node.create_subscription(String, "sacp_agent/status", self._on_status, latched)
+        node.create_subscription(String, t["status"], self._on_status, latched)
         self._closed = threading.Event()
         self._sensors = threading.Thread(target=self._publish_sensors, daemon=True)
         self._sensors.start()

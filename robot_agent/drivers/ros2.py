@@ -179,6 +179,7 @@ class Ros2Driver(Driver):
         self._active = self._closed = False
         self._entities: list[Any] = []  # what configure made, for cleanup
         self._parts: list[Any] = []  # the action server, diagnostics, RViz relay
+        self._undo: list[Callable[[], None]] = []  # run at close
         self._cmd_pub = self._status_pub = None
         self.agent: RobotAgent | None = None
         if self.params.autostart:
@@ -199,6 +200,19 @@ class Ros2Driver(Driver):
     @property
     def active(self) -> bool:
         return self._active
+
+    def route_logs(self, logger_name: str) -> None:
+        """Send Python logger `logger_name`'s records through this node's logger (printed
+        once, by ROS's console output, and on /rosout) until the driver closes."""
+        logger, handler = logging.getLogger(logger_name), RosoutHandler(self.log)
+        logger.addHandler(handler)
+        propagate, logger.propagate = logger.propagate, False
+
+        def restore() -> None:
+            logger.removeHandler(handler)
+            logger.propagate = propagate
+
+        self._undo.append(restore)
 
     # -- lifecycle (the node's transitions) ------------------------------------------------
     def _configure(self) -> None:
@@ -387,6 +401,8 @@ class Ros2Driver(Driver):
             part.close()
         self._executor.shutdown()
         self._spinner.join()
+        for undo in self._undo:
+            undo()
         self.node.destroy_node()
         rclpy.try_shutdown(context=self._context)
 
@@ -450,7 +466,5 @@ def create_driver(
     driver = Ros2Driver(
         robot_id, defaults=defaults, agent_settings=settings, ros_args=ros_arguments(ros_args)
     )
-    agent_log = logging.getLogger("robot_agent")
-    agent_log.addHandler(RosoutHandler(driver.log))
-    agent_log.propagate = False  # printed once, by ROS's console output
+    driver.route_logs("robot_agent")
     return driver
