@@ -1,15 +1,19 @@
 """An edge (services.edge.run_edge, or one pipeline worker: run_worker), or a Zenoh router,
-served from a thread for the length of a with-block."""
+served from a thread for the length of a with-block; a worker serving simulated robots."""
 
 from __future__ import annotations
 
 import threading
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 
-from common.config import ZenohSettings
+from waiting import wait_for
+
+from common.config import AgentZenohSettings, ZenohSettings
 from common.transport import run_router
+from robot_agent.agent import AgentSettings, RobotAgent
 from services.edge import EdgeSettings, run_edge, run_worker
+from sim.driver import SimWorld
 
 
 @contextmanager
@@ -48,3 +52,23 @@ def _serving(target: Callable[..., None], args: tuple, what: str, wait_s: float)
         stop.set()
         thread.join(wait_s)
     assert not thread.is_alive(), f"{what} did not shut down"
+
+
+@contextmanager
+def served_sim_fleet(
+    endpoint: str, instance: str, robots: Sequence[str], wait_s: float = 15.0
+) -> Iterator[tuple[SimWorld, list[RobotAgent]]]:
+    """One pipeline worker (SP planner) listening on `endpoint`, serving simulated `robots`
+    in the open room, each through its agent; yields once every robot is being served."""
+    settings = EdgeSettings(
+        zenoh=ZenohSettings(listen=[endpoint]), instance=instance, planner="sp", extra_planners=[]
+    )
+    agent_settings = AgentSettings(
+        zenoh=AgentZenohSettings(mode="client", connect=[endpoint]), connect_timeout_s=wait_s
+    )
+    with ExitStack() as stack:
+        stack.enter_context(worker_in_thread(settings, wait_s=wait_s))
+        sim = stack.enter_context(SimWorld.from_scenario("open", robot_ids=list(robots)))
+        agents = [stack.enter_context(RobotAgent(r, sim.robot(r), agent_settings)) for r in robots]
+        assert wait_for(lambda: all(a.metrics.accepted >= 3 for a in agents), wait_s), "not served"
+        yield sim, agents

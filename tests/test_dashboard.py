@@ -13,19 +13,14 @@ import time
 import urllib.error
 import urllib.request
 from collections.abc import Iterator
-from contextlib import ExitStack
 from pathlib import Path
 
 import pytest
-from edgeutil import worker_in_thread
+from edgeutil import served_sim_fleet
 from netutil import loopback_endpoint
 from waiting import wait_for
 
-from common.config import AgentZenohSettings, ZenohSettings
 from common.grid import save_map
-from robot_agent.agent import AgentSettings, RobotAgent
-from services.edge import EdgeSettings
-from sim.driver import SimWorld
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 # What works as root on a machine with no network beyond loopback (no sandbox, no GPU, no
@@ -68,18 +63,8 @@ def _start_dashboard(args: list[str]) -> tuple[subprocess.Popen, str]:
 def edge(tmp_path_factory) -> Iterator[tuple[str, Path]]:
     """A worker serving two simulated robots in the open room; the endpoint and the map."""
     endpoint = loopback_endpoint()
-    settings = EdgeSettings(
-        zenoh=ZenohSettings(listen=[endpoint]), instance="dash-w0", planner="sp", extra_planners=[]
-    )
-    agent_settings = AgentSettings(
-        zenoh=AgentZenohSettings(mode="client", connect=[endpoint]), connect_timeout_s=WAIT_S
-    )
-    with ExitStack() as stack:
-        stack.enter_context(worker_in_thread(settings, wait_s=WAIT_S))
-        sim = stack.enter_context(SimWorld.from_scenario("open", robots=len(ROBOTS)))
+    with served_sim_fleet(endpoint, "dash-w0", ROBOTS, WAIT_S) as (sim, _):
         map_yaml = save_map(sim.known_map, tmp_path_factory.mktemp("map") / "open.yaml")
-        agents = [stack.enter_context(RobotAgent(r, sim.robot(r), agent_settings)) for r in ROBOTS]
-        assert wait_for(lambda: all(a.metrics.accepted >= 3 for a in agents), WAIT_S)
         yield endpoint, map_yaml
 
 

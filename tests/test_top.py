@@ -6,21 +6,18 @@ from __future__ import annotations
 import subprocess
 import sys
 from collections.abc import Iterator
-from contextlib import ExitStack
 
 import pytest
-from edgeutil import worker_in_thread
+from edgeutil import served_sim_fleet
 from netutil import loopback_endpoint
 from rich.console import Console
 from waiting import wait_for
 
 from common.config import AgentZenohSettings, ZenohSettings
 from common.transport import open_session_retrying
-from robot_agent.agent import AgentSettings, RobotAgent
 from sacplanner.commands.goal import make_goal, send_goal
 from sacplanner.commands.top import render
 from sacplanner.fleet_view import FleetView
-from services.edge import EdgeSettings
 from sim.driver import SimWorld
 
 WAIT_S = 15.0
@@ -32,17 +29,7 @@ pytestmark = pytest.mark.xdist_group("top")
 def fleet() -> Iterator[tuple[str, SimWorld]]:
     """A worker serving two simulated robots; the edge's endpoint and the world."""
     endpoint = loopback_endpoint()
-    settings = EdgeSettings(
-        zenoh=ZenohSettings(listen=[endpoint]), instance="top-w0", planner="sp", extra_planners=[]
-    )
-    agent_settings = AgentSettings(
-        zenoh=AgentZenohSettings(mode="client", connect=[endpoint]), connect_timeout_s=WAIT_S
-    )
-    with ExitStack() as stack:
-        stack.enter_context(worker_in_thread(settings, wait_s=WAIT_S))
-        sim = stack.enter_context(SimWorld.from_scenario("open", robots=len(ROBOTS)))
-        agents = [stack.enter_context(RobotAgent(r, sim.robot(r), agent_settings)) for r in ROBOTS]
-        assert wait_for(lambda: all(a.metrics.accepted >= 3 for a in agents), WAIT_S)
+    with served_sim_fleet(endpoint, "top-w0", ROBOTS, WAIT_S) as (sim, _):
         yield endpoint, sim
 
 
