@@ -335,7 +335,7 @@ class VelocityCommand(Header):
 
 
 class Refusal(Sequenced):
-    """The edge will not plan for this robot now (it echoes the scan it refused): past its
+    """The edge will not plan for this robot now (it echoes the tick it refused): past its
     capacity, the robots admitted first keep being served fresh. The robot stops and keeps
     sending scans; it is served again once a slot is free."""
 

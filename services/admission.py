@@ -11,7 +11,8 @@ admitted.
 Robots are admitted first come, first served. When the capacity falls below the robots
 admitted (the cost rose), the ones admitted last are released first, so the robots that
 were served keep being served. A refused robot is told so at each of its ticks (a
-`Refusal` on its `refusal` key, with `retry_after_s`) and asked again at each of them:
+`Refusal` on its `refusal` key, with `retry_after_s`; a worker decides at the tick's
+odometry and does not decode the scan of a robot it refused) and asked again at each of them:
 a slot freed (a robot left or moved to another worker) goes to the next robot that asks.
 """
 
@@ -80,6 +81,14 @@ class Admission:
                 return False
             self._admitted[robot_id] = None
             return True
+
+    def would_admit(self, robot_id: str) -> bool:
+        """Would `admit` say yes now (admitted, or a slot free)? Takes no slot."""
+        with self._lock:
+            if robot_id in self._admitted:
+                return True
+            capacity = self._capacity()
+            return capacity is None or len(self._admitted) < capacity
 
     def release(self, robot_id: str) -> None:
         """The robot no longer needs this worker (it left, or moved to another)."""

@@ -97,7 +97,7 @@ class PipelineWorker(ZenohService):
         self._declared.append(self.membership.watch(self.session, self.prefix))
         # Every worker hears every robot's ticks: only its own share is decoded.
         self.subscribe(Topic.ODOM, Odometry, self._on_odometry, wants=self.membership.owns)
-        self.subscribe(Topic.SCAN, LaserScan, self._on_scan, wants=self.membership.owns)
+        self.subscribe(Topic.SCAN, LaserScan, self._on_scan, wants=self._serves)
         self.subscribe(Topic.GOAL, Goal, self._on_goal)
         self.subscribe(Topic.CANCEL, GoalCancel, lambda rid, c: self.goals.cancel(rid, c.goal_id))
         self.subscribe(Topic.PLANNER, PlannerChoice, self._on_planner_choice)
@@ -129,12 +129,22 @@ class PipelineWorker(ZenohService):
     # --- inputs (under the service lock) ---------------------------------------------------
 
     def _on_odometry(self, robot_id: str, odometry: Odometry) -> None:
-        if self.membership.owns(robot_id):
-            self._queue(robot_id, self._pairs.add_first(robot_id, odometry.seq, odometry))
+        # Admission is decided at a tick's odometry (its scan, the large half, shares its seq
+        # and stamp): a refused robot's scans are then not even decoded (`_serves`).
+        if not self.membership.owns(robot_id):
+            return
+        if not self.admission.admit(robot_id):
+            self._refuse(odometry)
+            return
+        self._queue(robot_id, self._pairs.add_first(robot_id, odometry.seq, odometry))
 
     def _on_scan(self, robot_id: str, scan: LaserScan) -> None:
         if self.membership.owns(robot_id):
             self._queue(robot_id, self._pairs.add_second(robot_id, scan.seq, scan))
+
+    def _serves(self, robot_id: str) -> bool:
+        """Would this worker plan this robot's ticks now (its own, and admitted or room)?"""
+        return self.membership.owns(robot_id) and self.admission.would_admit(robot_id)
 
     def _on_goal(self, robot_id: str, goal: Goal) -> None:
         self._goals[robot_id] = goal
@@ -146,21 +156,17 @@ class PipelineWorker(ZenohService):
             self.reject_input(Topic.PLANNER, robot_id, "planner", str(err))
 
     def _queue(self, robot_id: str, tick: tuple[Odometry, LaserScan] | None) -> None:
-        if tick is None:
-            return
-        if not self.admission.admit(robot_id):
-            self._refuse(tick[1])
-        elif self._ticks.put(robot_id, tick):
+        if tick is not None and self._ticks.put(robot_id, tick):
             self.counters.count("dropped_stale")
 
-    def _refuse(self, scan: LaserScan) -> None:
+    def _refuse(self, odometry: Odometry) -> None:
         refusal = Refusal(
-            robot_id=scan.robot_id,
-            seq=scan.seq,
-            stamp=scan.stamp,
+            robot_id=odometry.robot_id,
+            seq=odometry.seq,
+            stamp=odometry.stamp,
             retry_after_s=self.admission.params.retry_after_s,
         )
-        self.publish(scan.robot_id, Topic.REFUSAL, refusal, COMMAND_QOS)
+        self.publish(odometry.robot_id, Topic.REFUSAL, refusal, COMMAND_QOS)
         self.counters.count("refused")
 
     # --- ownership -------------------------------------------------------------------------

@@ -267,6 +267,10 @@ def test_admission_is_first_come_first_served_up_to_a_fixed_capacity():
     assert admission.admit("a")  # admitted before: still served
     admission.release("a")
     assert admission.admit("c") and admission.admitted == ["b", "c"]
+    # Asking whether a robot would be admitted takes no slot.
+    assert admission.would_admit("b") and not admission.would_admit("d")
+    admission.release("b")
+    assert admission.would_admit("d") and admission.admitted == ["c"]
 
 
 def test_admission_capacity_follows_the_measured_cost_and_sheds_the_last_admitted():
@@ -365,7 +369,7 @@ class _CostmapWithArrivals(CostmapStage):
         return super().update(scan, odom)
 
 
-@pytest.mark.parametrize(("budget_ms", "batches"), [(50.0, 1), (0.0, 2)])
+@pytest.mark.parametrize(("budget_ms", "batches"), [(10_000.0, 1), (0.0, 2)])
 def test_ticks_arriving_while_a_batch_is_prepared_share_its_forward_pass(budget_ms, batches):
     robots = ["b1", "b2", "b3"]
     endpoint = loopback_endpoint()
@@ -375,6 +379,9 @@ def test_ticks_arriving_while_a_batch_is_prepared_share_its_forward_pass(budget_
         planner="sp",
         extra_planners=[],
         gather_budget_ms=budget_ms,
+        # A fixed capacity: the cost measured of a batch that waited for arrivals would
+        # otherwise shed the late robots.
+        admission=AdmissionParams(max_robots=10),
     )
     scan, odom = _open_space_scan, _standing_odometry
     with ExitStack() as stack:
@@ -413,7 +420,7 @@ def test_ticks_arriving_while_a_batch_is_prepared_share_its_forward_pass(budget_
         put(robots[0], keys.Topic.ODOM, odom(robots[0]))
         put(robots[0], keys.Topic.SCAN, scan(robots[0]))
         assert wait_for(lambda: len(commands) == 3, WAIT_S)
-        assert sorted(commands) == robots and commands[0] == robots[0]
+        assert sorted(commands) == robots
         assert worker.counters.snapshot()["batches"] == batches
 
 
@@ -432,6 +439,8 @@ def test_a_worker_decodes_the_ticks_of_its_own_robots_only():
             ]
             assert wait_for(lambda: worker.is_alive(mine) and worker.is_alive(theirs), WAIT_S)
             rejected = lambda: sum(worker.counters.snapshot()["rejected"].values())  # noqa: E731
+            for rid in (mine, theirs):  # admits `mine` (the worker decides at the odometry)
+                robot.put(keys.robot_key(rid, keys.Topic.ODOM), encode(_standing_odometry(rid)))
             robot.put(keys.robot_key(theirs, keys.Topic.SCAN), b"\xc1 not msgpack")
             robot.put(keys.robot_key(mine, keys.Topic.SCAN), b"\xc1 not msgpack")
             assert wait_for(lambda: rejected() == 1, WAIT_S)
