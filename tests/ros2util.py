@@ -253,12 +253,12 @@ def shim_rig(
             stack.enter_context(spinning_node("test_robot")), sim.robot("r1"), scan_filter
         )
         stack.callback(ros.close)
-        driver = Ros2Driver("r1", parameters)
-        stack.callback(driver.close)
-        settings = driver.agent_settings.model_copy(
+        settings = SETTINGS.model_copy(
             update={"zenoh": AgentZenohSettings(connect=[endpoint]), "connect_timeout_s": WAIT_S}
         )
-        agent = stack.enter_context(RobotAgent("r1", driver, settings))
+        driver = Ros2Driver("r1", parameters, agent_settings=settings)
+        stack.callback(driver.close)
+        agent = stack.enter_context(RobotAgent("r1", driver, driver.agent_settings))
         driver.attach(agent)
         yield Rig(edge, sim.robot("r1"), ros, agent, driver, endpoint)
 
