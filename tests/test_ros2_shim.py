@@ -9,7 +9,7 @@ from contextlib import ExitStack
 
 import numpy as np
 import pytest
-from geometry_msgs.msg import TwistStamped
+from geometry_msgs.msg import Twist, TwistStamped
 from nav_msgs.msg import Odometry
 from netutil import loopback_endpoint
 from rclpy.qos import qos_profile_sensor_data
@@ -151,6 +151,46 @@ def test_agent_command_runs_the_ros2_driver_with_ros_args_from_the_environment(m
     assert all(m.header.frame_id == "base_footprint" for m in stamped)
     assert all(m.twist.linear.x == 0.0 and m.twist.angular.z == 0.0 for m in stamped)
     assert stamped[-1].header.stamp.sec > 0
+
+
+def agent_cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser()
+    agent_command.register(parser.add_subparsers())
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+def test_ros_args_on_the_command_line_set_topics_and_the_agents_own_settings(monkeypatch):
+    endpoint = loopback_endpoint()
+    twists: list[Twist] = []
+    seen: list[float] = []
+    original = agent_command.RobotAgent
+
+    def noting_agent(robot_id, driver, settings):  # the settings the agent is built with
+        seen.append(settings.robot.limits.v_max)
+        return original(robot_id, driver, settings)
+
+    monkeypatch.setattr(agent_command, "RobotAgent", noting_agent)
+    monkeypatch.setenv("SACP_ROS_ARGS", "-p cmd_vel_stamped:=true")  # the command line wins
+    with ExitStack() as stack:
+        edge = Edge(endpoint).start()
+        stack.callback(edge.stop)
+        base = stack.enter_context(spinning_node("test_base"))
+        base.create_subscription(Twist, "base/cmd_vel", twists.append, 10)
+        ros = ["-r", "cmd_vel:=base/cmd_vel", "-p", "cmd_vel_stamped:=false"]
+        ros += ["-p", "robot.limits.v_max:=0.3"]
+        argv = ["agent", "--driver", "ros2", "--connect", endpoint, "--duration", "1.5"]
+        assert agent_cli([*argv, "--ros-args", *ros]) == 0
+    assert seen == [0.3]
+    assert len(twists) >= 0.7 * 1.5 / CONTROL_PERIOD, "Twist, on the remapped topic"
+
+
+def test_a_bad_agent_parameter_is_refused_naming_it(capsys):
+    argv = ["agent", "--driver", "ros2", "--duration", "1"]
+    assert agent_cli([*argv, "--ros-args", "-p", "robot.limits.v_max:=-1.0"]) == 2
+    err = capsys.readouterr().err
+    assert "robot.limits.v_max" in err and "greater than 0" in err
+    assert agent_cli(["agent", "--driver", "sim", "--ros-args", "-p", "x:=1"]) == 2
 
 
 def test_scans_wait_for_fresh_odometry_and_a_fast_lidar_is_brought_down_to_the_scan_rate():

@@ -95,7 +95,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         metavar="ARG",
         help="--driver ros2: ROS arguments for the node, as any ROS 2 node takes them "
-        "(-p name:=value, -r from:=to, --params-file F, up to a `--` or the end of the line)",
+        "(-p name:=value, -r from:=to, --params-file F); last on the line",
     )
     parser.set_defaults(func=run)
 
@@ -157,11 +157,6 @@ def _run_ros2(
     if len(robot_ids) != 1:
         print("error: --driver ros2 runs one robot; give one --robot-id", file=sys.stderr)
         return 2
-    if "--" in ros_args:  # ROS's end of its arguments: nothing of ours may follow
-        ros_args, rest = ros_args[: ros_args.index("--")], ros_args[ros_args.index("--") + 1 :]
-        if rest:
-            print(f"error: put {' '.join(rest)} before --ros-args", file=sys.stderr)
-            return 2
     try:
         from robot_agent.drivers import ros2  # optional: needs rclpy
         from robot_agent.drivers.ros2_agent_params import ParameterError
