@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import sys
 from pathlib import Path
 
 from rich.console import Console
@@ -79,9 +80,14 @@ def print_report(rep: dict, title: str) -> None:
 
 
 def run(args) -> int:
+    from services.inference.checkpoint import PolicyFileError
     from training.evaluate import report, run_episodes, shielded_actor
 
-    act, params, name = _actor(args)
+    try:
+        act, params, name = _actor(args)
+    except (PolicyFileError, FileNotFoundError) as err:
+        print(f"sacplanner eval: {err}", file=sys.stderr)
+        return 2
     if args.shield:
         act, name = shielded_actor(act), f"{name} + shield"
     with Progress(transient=True) as bar:

@@ -6,7 +6,12 @@ The record is typed in ``training`` (which services do not import) and passes th
 here as a plain dict.
 
 Everything saved is tensors, dicts, lists, numbers and strings, so a file is read with
-``torch.load(weights_only=True)``: loading a policy unpickles no code.
+``torch.load(weights_only=True)``: loading a policy unpickles no code, and a file that asks
+for any (a crafted pickle) is refused before anything of it runs.
+
+Served, a policy file is also checked against its model card's evaluation report beside
+it (``<name>.eval.json``, written by ``sacplanner eval``): the report names the sha256 of
+the weights it scored, and different bytes are refused (``check_model_card``).
 
 Two forms are read:
 
@@ -20,6 +25,9 @@ Two forms are read:
 
 from __future__ import annotations
 
+import hashlib
+import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from pickle import UnpicklingError
@@ -103,8 +111,11 @@ def read_policy_file(path: str | Path, device: str | torch.device = "cpu") -> Po
         with torch.serialization.safe_globals([TorchVersion]):
             blob = torch.load(path, map_location=device, weights_only=True)
     except UnpicklingError as exc:
+        wanted = re.search(r"GLOBAL (\S+)", str(exc))
         raise PolicyFileError(
-            f"{path}: holds more than tensors and plain data; not unpickled ({exc})"
+            f"{path}: refused: loading it would call {wanted.group(1) if wanted else 'code'}, "
+            "and a policy file holds only tensors and plain data (not unpickled: nothing of "
+            "it ran)"
         ) from exc
     if isinstance(blob, dict) and {"weights", "policy_meta"} <= blob.keys():
         meta = validated(
@@ -121,6 +132,35 @@ def read_policy_file(path: str | Path, device: str | torch.device = "cpu") -> Po
         training = {k: v for k, v in legacy.items() if k not in LEGACY_POLICY_KEYS}
         return PolicyFile(blob["policy"], meta, training)
     raise PolicyFileError(f"{path}: not a sacplanner policy file")
+
+
+def card_report_path(path: str | Path) -> Path:
+    """Where a policy's evaluation report lies: beside it, ``<name>.eval.json``."""
+    return Path(path).with_suffix(".eval.json")
+
+
+def check_model_card(path: str | Path) -> str | None:
+    """The sha256 of the policy file at ``path``; ``PolicyFileError`` where its model card's
+    report (beside it) names other weights. None where it has no report (a run's own
+    ``policy.pt``): nothing to check against."""
+    path = Path(path)
+    report_path = card_report_path(path)
+    if not report_path.exists():
+        return None
+    try:
+        claimed = json.loads(report_path.read_text())["policy_sha256"]
+    except (ValueError, KeyError, TypeError) as exc:
+        raise PolicyFileError(
+            f"{report_path}: no policy_sha256 to check {path.name} against ({exc!r})"
+        ) from exc
+    actual = hashlib.sha256(path.read_bytes()).hexdigest()
+    if actual != claimed:
+        raise PolicyFileError(
+            f"{path}: sha256 {actual} is not the {claimed} its model card's report "
+            f"({report_path.name}) was made for: the weights were replaced or damaged; serve "
+            "the file the card describes, or evaluate this one (sacplanner eval --json) first"
+        )
+    return actual
 
 
 def _legacy_policy_meta(network: dict, meta: dict) -> PolicyMeta:

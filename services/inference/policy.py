@@ -19,6 +19,7 @@ from common.robot import DEFAULT_ROBOT
 from services.inference.checkpoint import (
     NetworkSizes,
     PolicyMeta,
+    check_model_card,
     policy_file_blob,
     read_policy_file,
 )
@@ -206,8 +207,12 @@ class SACPolicy:
         return self.meta.obs_shape
 
     @classmethod
-    def load(cls, path: str | Path, device: str = "auto") -> SACPolicy:
+    def load(cls, path: str | Path, device: str = "auto", check_card: bool = False) -> SACPolicy:
+        """The policy of a file; ``check_card`` (serving): refused where the model card's
+        report beside it was made for other weights."""
         dev = pick_device(device)
+        if check_card:
+            check_model_card(path)
         file = read_policy_file(path, dev)
         net = PolicyNetwork(NetworkConfig.serving(file.meta))
         net.load_state_dict(file.weights)

@@ -22,7 +22,7 @@ class SACPlanner(LocalPlanner):
             path = Path(policy)
             if not path.exists():
                 raise FileNotFoundError(f"policy checkpoint not found: {path}")
-            policy = SACPolicy.load(path, device)
+            policy = SACPolicy.load(path, device, check_card=True)  # what its card describes
         self.policy = policy
         # The policy's input is these states stacked (its network is built to their shape).
         meta = policy.meta
