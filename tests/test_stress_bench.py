@@ -31,15 +31,21 @@ def test_the_matrix_starts_clean_and_holds_each_cell_once():
         Cell(100.0, 30.0, 0.0),
         Cell(100.0, 30.0, 0.05),
         Cell(partition=(2.0, 10.0)),
+        Cell(bandwidth_mbps=0.1),
     ]
     impairment = Cell(100.0, 30.0, 0.05).impairment()  # half the round trip each way
     assert (impairment.delay_s, impairment.jitter_s, impairment.loss) == (0.05, 0.015, 0.05)
+    assert Cell(bandwidth_mbps=0.1).impairment().bandwidth_bps == 1e5
+    assert matrix(_args(partitions=[], bandwidths_mbps=[], delays_ms=[0.0], losses=[0.0])) == [
+        Cell()
+    ]
 
 
 @pytest.mark.parametrize(
     "flags",
     [
         ["--partitions", "10/2"],
+        ["--bandwidths-mbps", "0"],
         ["--partitions", "2"],
         ["--delays-ms", "-5"],
         ["--mitigations", "sometimes"],

@@ -6,7 +6,8 @@ open room, ``--robots-per-scenario`` robots each), each driven by its real ``Rob
 connected to the edge through one `ImpairedLink` (sacplanner.link; every robot's connection
 gets its own random draws, the partitions are the same for all). Each cell of the matrix is
 one impairment: an added round trip (split evenly over the two directions, with the jitter
-split likewise) x a loss rate, plus the partition cells; every cell starts a fresh fleet.
+split likewise) x a loss rate, plus cells of a partition schedule or a bandwidth cap (each
+connection's own, both ways) on an otherwise clean link; every cell starts a fresh fleet.
 
 Each matrix runs once per ``--mitigations`` mode against an edge of its own: ``off`` (the
 agent's watchdog alone, the edge plans from the scanned pose), ``guard`` (the agent's
@@ -67,6 +68,7 @@ QUICK = {
     "delays_ms": [0.0, 200.0],
     "losses": [0.0],
     "partitions": [],
+    "bandwidths_mbps": [],
     "mitigations": ["on"],
     "robots_per_scenario": 1,
 }
@@ -76,6 +78,7 @@ CELL_KEYS = (
     "jitter_ms",
     "loss",
     "partition",
+    "bandwidth_mbps",
     "robots",
     "reached",
     "collisions",
@@ -118,6 +121,14 @@ def add_arguments(parser) -> None:
         help='outages of T s every P s, cells of their own on a clean link ("" none)',
     )
     parser.add_argument(
+        "--bandwidths-mbps",
+        type=_floats_or_none,
+        default=[0.1],
+        metavar="MBPS,...",
+        help='bandwidth caps each way, cells of their own on a clean link ("" none); a robot '
+        "sends about 0.08 Mbit/s",
+    )
+    parser.add_argument(
         "--mitigations",
         type=_names(tuple(MITIGATIONS)),
         default=["off", "on"],
@@ -144,6 +155,15 @@ def _floats(text: str) -> list[float]:
         values = []
     if not values or min(values) < 0:
         raise argparse.ArgumentTypeError(f"expected non-negative numbers A,B,..., got {text!r}")
+    return values
+
+
+def _floats_or_none(text: str) -> list[float]:
+    if not text.strip():
+        return []
+    values = _floats(text)
+    if min(values) <= 0:
+        raise argparse.ArgumentTypeError(f"bandwidths must be positive, got {text!r}")
     return values
 
 
@@ -185,6 +205,7 @@ class Cell:
     jitter_ms: float = 0.0  # +- on the round trip
     loss: float = 0.0
     partition: tuple[float, float] | None = None  # (down s, every s)
+    bandwidth_mbps: float | None = None  # each way
 
     @property
     def clean(self) -> bool:
@@ -200,11 +221,14 @@ class Cell:
             loss=self.loss,
             partition_s=down,
             partition_every_s=every,
+            bandwidth_bps=None if self.bandwidth_mbps is None else self.bandwidth_mbps * 1e6,
         )
 
     def label(self) -> str:
         if self.partition is not None:
             return f"down {self.partition[0]:g} s every {self.partition[1]:g} s"
+        if self.bandwidth_mbps is not None:
+            return f"capped at {self.bandwidth_mbps:g} Mbit/s"
         return f"rtt +{self.delay_ms:g}+-{self.jitter_ms:g} ms, loss {self.loss:g}"
 
 
@@ -217,6 +241,7 @@ def matrix(args) -> list[Cell]:
             if cell not in cells:
                 cells.append(cell)
     cells += [Cell(partition=p) for p in args.partitions]
+    cells += [Cell(bandwidth_mbps=b) for b in args.bandwidths_mbps]
     return cells
 
 
@@ -461,6 +486,7 @@ def cell_figures(
         "jitter_ms": cell.jitter_ms,
         "loss": cell.loss,
         "partition": None if cell.partition is None else list(cell.partition),
+        "bandwidth_mbps": cell.bandwidth_mbps,
         "robots": len(robots),
         "reached": sum(r["reached"] for r in robots),
         "collisions": sum(r["collided"] for r in robots),
@@ -486,9 +512,7 @@ def aims(cells: list[dict]) -> dict[str, Any]:
     for mode in sorted({c["mitigation"] for c in cells}):
         mine = [c for c in cells if c["mitigation"] == mode]
         everyone = [c["reached"] == c["robots"] and c["collisions"] == 0 for c in mine]
-        target = [
-            c for c in mine if c["delay_ms"] == 100 and c["loss"] == 0.05 and not c["partition"]
-        ]
+        target = [c for c in mine if c["delay_ms"] == 100 and c["loss"] == 0.05 and _on_the_grid(c)]
         parted = [c for c in mine if c["partition"] == [2.0, 10.0]]
         verdicts[mode] = {
             "all_cells_all_reached_no_collision": all(everyone),
@@ -506,15 +530,21 @@ def aims(cells: list[dict]) -> dict[str, Any]:
     return verdicts
 
 
+def _on_the_grid(cell: dict) -> bool:
+    """A cell of the delay x loss grid (not a partition or bandwidth cell)."""
+    return not cell["partition"] and cell["bandwidth_mbps"] is None
+
+
 def flat_figures(figures: dict[str, Any]) -> dict[str, Any]:
     """One line per cell for the terminal."""
     flat: dict[str, Any] = {}
     for c in figures["cells"]:
-        name = (
-            f"{c['mitigation']}_down{c['partition'][0]:g}every{c['partition'][1]:g}"
-            if c["partition"]
-            else f"{c['mitigation']}_rtt{c['delay_ms']:g}_loss{c['loss']:g}"
-        )
+        if c["partition"]:
+            name = f"{c['mitigation']}_down{c['partition'][0]:g}every{c['partition'][1]:g}"
+        elif c["bandwidth_mbps"] is not None:
+            name = f"{c['mitigation']}_cap{c['bandwidth_mbps']:g}mbps"
+        else:
+            name = f"{c['mitigation']}_rtt{c['delay_ms']:g}_loss{c['loss']:g}"
         flat[name] = (
             f"reached {c['reached']}/{c['robots']}, collisions {c['collisions']}, "
             f"time {c['mean_time_s']} s (x{c['time_ratio']}), stopped "
@@ -541,7 +571,7 @@ def write_png(path: Path, figures: dict[str, Any]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cells = [c for c in figures["cells"] if not c["partition"]]
+    cells = [c for c in figures["cells"] if _on_the_grid(c)]
     modes = sorted({c["mitigation"] for c in cells}, key=list(MITIGATIONS).index)
     delays = sorted({c["delay_ms"] for c in cells})
     losses = sorted({c["loss"] for c in cells})
