@@ -267,3 +267,43 @@ def test_the_mtls_deployment_under_prefix_fleet7_drives_robot_r1_to_its_goal(tmp
         assert json.loads(out.strip().splitlines()[-1])["final_state"] == "goal_reached"
     finally:
         stack.kill_all()
+
+
+# --- the links the latency benchmark compares -------------------------------------------------
+
+
+def test_the_benchmark_links_carry_samples_over_mutual_tls_and_quic():
+    from common.config import ZenohSettings
+    from common.transport import open_session, open_session_retrying
+    from sacplanner.benchmarks.links import links
+
+    with links(["tcp", "tls", "quic"]) as by_protocol:
+        assert by_protocol["tcp"].listen_config is None
+        for protocol in ("tls", "quic"):
+            link = by_protocol[protocol]
+            endpoint = link.endpoint()
+            assert endpoint.startswith(f"{protocol}/127.0.0.1:")
+            listening = ZenohSettings(listen=[endpoint], config_file=link.listen_config)
+            dialling = ZenohSettings(listen=[], connect=[endpoint], config_file=link.connect_config)
+            with open_session(listening) as server, open_session_retrying(dialling, 10) as client:
+                inbox = Inbox(server, "bench/link")
+                assert put_until(client, "bench/link", inbox), protocol
+            # control: the same endpoint without the client's certificate links to nothing
+            endpoint = link.endpoint()  # a fresh port: a closed QUIC socket lingers a while
+            listening = ZenohSettings(listen=[endpoint], config_file=link.listen_config)
+            plain = ZenohSettings(listen=[], connect=[endpoint])
+            with (
+                open_session(listening),
+                pytest.raises(TimeoutError),
+                open_session_retrying(plain, timeout_s=2),
+            ):
+                pass
+
+
+@pytest.mark.parametrize("text", ["", "tcp,tcp", "udp", "tls,ws"])
+def test_the_benchmark_refuses_unknown_or_repeated_transports(text):
+    from sacplanner.benchmarks.links import parse_protocols
+
+    with pytest.raises(ValueError, match="transports are some of tcp, tls, quic"):
+        parse_protocols(text)
+    assert parse_protocols("quic, tcp") == ["quic", "tcp"]

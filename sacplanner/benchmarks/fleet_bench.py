@@ -297,9 +297,16 @@ def find_capacity(measured: dict, args, ticks: list, deadline: float) -> None:
 
 class PinnedEdge:
     """`sacplanner serve` on `endpoint` with `extra` arguments, pinned to `cores` (None: not
-    pinned); in its own process group, so its workers go with it; stderr kept for errors."""
+    pinned), `env` added to its environment; in its own process group, so its workers go
+    with it; stderr kept for errors."""
 
-    def __init__(self, endpoint: str, extra: list[str], cores: list[int] | None = None):
+    def __init__(
+        self,
+        endpoint: str,
+        extra: list[str],
+        cores: list[int] | None = None,
+        env: dict[str, str] | None = None,
+    ):
         command = [sys.executable, "-m", "sacplanner.cli", "serve", "--listen", endpoint, *extra]
         if cores is not None:
             taskset = shutil.which("taskset")
@@ -308,7 +315,11 @@ class PinnedEdge:
             command = [taskset, "-c", ",".join(map(str, cores)), *command]
         self._log = tempfile.TemporaryFile("w+")  # noqa: SIM115 - closed by close()
         self._process = subprocess.Popen(
-            command, stdout=subprocess.DEVNULL, stderr=self._log, start_new_session=True
+            command,
+            stdout=subprocess.DEVNULL,
+            stderr=self._log,
+            start_new_session=True,
+            env=None if env is None else {**os.environ, **env},
         )
         self.pid = self._process.pid  # taskset execs the edge: the same process
 

@@ -14,6 +14,11 @@ square of the robots per room. Measured, after a warm-up:
 - commands older than ``max_command_age`` (dropped as stale) and watchdog timeouts;
 - the floor: two bare Zenoh sessions ping-ponging a scan-sized payload on this machine.
 
+``--transport tcp,tls,quic`` measures the same over each link protocol in one run, a fresh
+edge per protocol and size: tls and quic with mutual TLS, certificates made for the run
+(``sacplanner.benchmarks.links``); each protocol's figures are keyed ``<protocol>_n<size>_*``,
+with its round trip over tcp's (``*_vs_tcp``) and its own floor.
+
 Edge and robots share one host, so the edge's trace clock (``time.time``) and the robots'
 (``time.monotonic``) differ by an offset measured here; it splits the round trip into
 robot-to-edge, edge and edge-to-robot. The simulated fleet competes with the edge for the
@@ -37,8 +42,8 @@ from typing import Any
 import numpy as np
 
 from common.stats import percentiles_ms
-from sacplanner.benchmarks.common import loopback_endpoint
 from sacplanner.benchmarks.fleet_bench import PinnedEdge
+from sacplanner.benchmarks.links import Link, links, parse_protocols
 
 DESCRIPTION = "fleet scan->command round trip on a `sacplanner serve` edge vs the Zenoh floor, ms"
 
@@ -74,6 +79,21 @@ def add_arguments(parser) -> None:
         "--physics-hz", type=float, default=10.0, help="simulation step rate (>= --rate)"
     )
     parser.add_argument("--floor-samples", type=int, default=300, help="echo round trips")
+    parser.add_argument(
+        "--transport",
+        type=_protocols,
+        default=["tcp"],
+        metavar="P,P,...",
+        help="link protocols to measure in one run: tcp, tls, quic (mutual TLS, certificates "
+        "made for the run); default tcp",
+    )
+
+
+def _protocols(text: str) -> list[str]:
+    try:
+        return parse_protocols(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from err
 
 
 def _sizes(text: str) -> list[int]:
@@ -93,36 +113,63 @@ def run(args) -> dict:
         raise SystemExit("--physics-hz must be at least --rate: scans are taken on steps")
     logging.getLogger("robot_agent").setLevel(logging.WARNING)  # N robots' state changes
     figures: dict[str, Any] = {"planner": args.planner, "rate_hz": args.rate}
-    for size in args.sweep or [args.robots]:
-        _progress(f"{size} robot(s): Zenoh echo floor")
-        floor = _echo_floor(args.floor_samples)
-        fleet = _run_fleet(size, args)
-        figures |= {f"n{size}_{key}": value for key, value in (fleet | floor).items()}
-        rtt, echo = fleet.get("rtt_p50_ms"), floor["floor_p50_ms"]
-        if rtt is not None:
-            figures[f"n{size}_ratio_p50"] = round(rtt / echo, 1)
-            figures[f"n{size}_ratio_p99"] = round(fleet["rtt_p99_ms"] / floor["floor_p99_ms"], 1)
-        _progress(f"{size} robot(s): rtt p50 {rtt} ms, floor p50 {echo} ms")
+    named = args.transport != ["tcp"]  # the figures of a tcp-only run keep their names
+    with links(args.transport) as by_protocol:
+        for protocol, link in by_protocol.items():
+            for size in args.sweep or [args.robots]:
+                key = f"{protocol}_n{size}" if named else f"n{size}"
+                figures |= _measure(size, args, link, key)
+                tcp_rtt = figures.get(f"tcp_n{size}_rtt_p50_ms")
+                if protocol != "tcp" and tcp_rtt and figures[f"{key}_rtt_p50_ms"] is not None:
+                    for q in ("p50", "p99"):
+                        ratio = figures[f"{key}_rtt_{q}_ms"] / figures[f"tcp_n{size}_rtt_{q}_ms"]
+                        figures[f"{key}_rtt_{q}_vs_tcp"] = round(ratio, 2)
+    if named:
+        figures["transports"] = args.transport
+    return figures
+
+
+def _measure(size: int, args, link: Link, key: str) -> dict[str, Any]:
+    """One fleet size over one link protocol: its figures under `key`_."""
+    label = f"{size} robot(s) over {link.protocol}"
+    _progress(f"{label}: Zenoh echo floor")
+    floor = _echo_floor(args.floor_samples, link)
+    fleet = _run_fleet(size, args, link)
+    figures = {f"{key}_{name}": value for name, value in (fleet | floor).items()}
+    rtt, echo = fleet.get("rtt_p50_ms"), floor["floor_p50_ms"]
+    if rtt is not None:
+        figures[f"{key}_ratio_p50"] = round(rtt / echo, 1)
+        figures[f"{key}_ratio_p99"] = round(fleet["rtt_p99_ms"] / floor["floor_p99_ms"], 1)
+    _progress(f"{label}: rtt p50 {rtt} ms, floor p50 {echo} ms")
     return figures
 
 
 # -- the fleet against a fresh edge -----------------------------------------------------------
 
 
-def _run_fleet(size: int, args) -> dict[str, Any]:
+def _run_fleet(size: int, args, link: Link) -> dict[str, Any]:
     from common.config import AgentZenohSettings, ZenohSettings
     from common.transport import open_session_retrying
     from robot_agent.agent import AgentSettings, RobotAgent
 
-    endpoint = loopback_endpoint()
+    endpoint = link.endpoint()
+    dial = _config_file(link.connect_config)
     settings = AgentSettings(
-        zenoh=AgentZenohSettings(connect=[endpoint]), rate_hz=args.rate, planner=args.planner
+        zenoh=AgentZenohSettings(connect=[endpoint], **dial),
+        rate_hz=args.rate,
+        planner=args.planner,
     )
     with ExitStack() as stack:
-        edge = PinnedEdge(endpoint, ["--planner", args.planner, "--instance", EDGE_INSTANCE])
+        edge = PinnedEdge(
+            endpoint,
+            ["--planner", args.planner, "--instance", EDGE_INSTANCE],
+            env={"SACP_ZENOH__CONFIG_FILE": link.listen_config} if link.listen_config else None,
+        )
         stack.callback(edge.close)
         observer = stack.enter_context(
-            open_session_retrying(ZenohSettings(listen=[], connect=[endpoint]), timeout_s=30)
+            open_session_retrying(
+                ZenohSettings(listen=[], connect=[endpoint], **dial), timeout_s=30
+            )
         )
         _wait_for_inference(observer, edge)
         traces = TraceCollector(observer)
@@ -341,22 +388,29 @@ def _process_cpu_s(pid: int) -> float | None:
 # -- the floor: bare Zenoh ------------------------------------------------------------------------
 
 
-def _echo_floor(samples: int) -> dict[str, Any]:
-    """Round trip of a scan-sized payload between two Zenoh sessions over loopback TCP, with
-    the commands' QoS: what no edge on this machine can beat."""
+def _config_file(path: str | None) -> dict[str, str]:
+    """The settings field of a link's config file, where it has one."""
+    return {"config_file": path} if path else {}
+
+
+def _echo_floor(samples: int, link: Link) -> dict[str, Any]:
+    """Round trip of a scan-sized payload between two Zenoh sessions over loopback on the
+    link's protocol, with the commands' QoS: what no edge on this machine can beat."""
     import zenoh
 
     from common.codec import encode
     from common.config import ZenohSettings
     from common.transport import open_session, open_session_retrying
 
-    endpoint = loopback_endpoint()
+    endpoint = link.endpoint()
     payload = encode(_scan_like())
     qos = {"priority": zenoh.Priority.REAL_TIME, "express": True}
     echoes: queue.SimpleQueue[float] = queue.SimpleQueue()
+    listening = ZenohSettings(listen=[endpoint], **_config_file(link.listen_config))
+    dialling = ZenohSettings(listen=[], connect=[endpoint], **_config_file(link.connect_config))
     with (
-        open_session(ZenohSettings(listen=[endpoint])) as server,
-        open_session_retrying(ZenohSettings(listen=[], connect=[endpoint]), timeout_s=10) as client,
+        open_session(listening) as server,
+        open_session_retrying(dialling, timeout_s=10) as client,
     ):
         server.declare_subscriber(
             f"{FLOOR_KEY}/ping", lambda s: server.put(f"{FLOOR_KEY}/pong", s.payload, **qos)
