@@ -8,6 +8,11 @@ absent from the known map and are seen only by the LiDAR.
 
 Seeds: an episode is fully determined by (split, seed, index); the split is part
 of the generator's entropy, so training and evaluation episodes never coincide.
+
+Besides the training mix (``FAMILIES``) it draws, on request only, ``clutter``: a
+BARN-like field of cylinders and short bars in staggered rows across the robot's way,
+every passage between two of them (and between rows) 1.1-1.6 robot widths wide, as in the
+BARN worlds where the shipped policy stood behind the shield (docs/results.md).
 """
 
 from __future__ import annotations
@@ -27,6 +32,8 @@ from sim.shapes import border_walls, fill_box, fill_disc, fill_segment
 from sim.world import MovingObstacle, World
 
 FAMILIES = ("open", "doorway", "tight_turn", "obstacle_in_way", "moving_obstacle")
+EXTRA_FAMILIES = ("clutter",)  # drawn on request (`family=`), not in the training mix
+ALL_FAMILIES = FAMILIES + EXTRA_FAMILIES
 SPLITS = {"train": 0, "eval": 1, "test": 2}
 # The global planner as the episodes are drawn with it: a start or target in an impassable
 # cell makes the layout infeasible (no tolerance), and the path is the raw cell-centre one,
@@ -49,6 +56,9 @@ class GeneratorParams(BaseModel):
     waypoint_min: float = Field(1.5, description="Shortest path distance to the waypoint, m.")
     waypoint_max: float = Field(3.5, description="Longest path distance to the waypoint, m.")
     clearance: float = Field(0.22, description="Free clearance a feasible path keeps, m.")
+    clutter_passages: tuple[float, float] = Field(
+        (1.1, 1.6), description="clutter: passage widths drawn from, in robot widths."
+    )
 
 
 @dataclass
@@ -75,6 +85,8 @@ class TrainingScenarioGenerator:
     def sample(self, split: str, seed: int, index: int, family: str | None = None) -> Episode:
         key = (SPLITS[split], int(seed), int(index))
         rng = np.random.default_rng(list(key))
+        if family is not None and family not in ALL_FAMILIES:
+            raise ValueError(f"unknown family {family!r}: one of {', '.join(ALL_FAMILIES)}")
         if family is None:
             names = list(self.params.family_weights)
             w = np.array([self.params.family_weights[n] for n in names], float)
@@ -123,7 +135,10 @@ class TrainingScenarioGenerator:
         if family == "moving_obstacle":
             moving.append(self._pedestrian(path, s_wp, rng))
 
-        self._check_feasible(true_grid, start, (wx, wy))
+        # A clutter field's passages are narrower than the mix's clearance: there the robot's
+        # own half width must fit (the global plan's rule), no more.
+        clearance = self.costmap.footprint_width / 2 if family == "clutter" else p.clearance
+        self._check_feasible(true_grid, start, (wx, wy), clearance)
         yaw0 = _heading_at(path, 0.2)
         if rng.random() < 0.15:
             yaw = rng.uniform(-math.pi, math.pi)
@@ -154,14 +169,14 @@ class TrainingScenarioGenerator:
             raise InfeasibleLayout("target too close")
         return plan.points
 
-    def _check_feasible(self, grid: OccupancyGrid, start, waypoint) -> None:
-        """A path with the clearance must exist in the true world (unexpected obstacles too)."""
+    def _check_feasible(self, grid: OccupancyGrid, start, waypoint, clearance: float) -> None:
+        """A path with `clearance` must exist in the true world (unexpected obstacles too)."""
         blocked = inflate(
             grid.occupied(),
             self.costmap.model_copy(
                 update={
-                    "footprint_width": 2 * self.params.clearance,
-                    "footprint_length": 2 * self.params.clearance,
+                    "footprint_width": 2 * clearance,
+                    "footprint_length": 2 * clearance,
                 }
             ),
         )
@@ -278,6 +293,55 @@ class TrainingScenarioGenerator:
 
     def _layout_moving_obstacle(self, grid, frame, rng):
         return self._layout_obstacle_in_way(grid, frame, rng)
+
+    def _layout_clutter(self, grid, frame, rng):
+        """A walled room (|y| <= 1.2-2 m, x from -1 m to 2 m past the field) with rows of
+        cylinders and short bars across it from x = 0.9 m for 2-3 m: each gap along a row,
+        to the walls, and between rows drawn from the passage widths, so no way round the
+        field. The target lies beyond it."""
+        lo, hi = (w * self.costmap.footprint_width for w in self.params.clutter_passages)
+        half = rng.uniform(1.2, 2.0)
+        x, x_end = 0.9, 0.9 + rng.uniform(2.0, 3.0)
+        t = 0.1
+        corners = [(-1.0, -half - t / 2), (x_end + 2.0, -half - t / 2)]
+        corners += [(x_end + 2.0, half + t / 2), (-1.0, half + t / 2)]
+        for a, b in zip(corners, corners[1:] + corners[:1], strict=True):
+            fill_segment(grid, *frame.apply(*a), *frame.apply(*b), t)
+        while True:
+            depth = rng.uniform(0.15, 0.2)  # the row's extent along the way
+            if x + depth > x_end:
+                break
+            for cy, size in _row(2.0 * half, depth, lo, hi, rng):
+                centre = frame.apply(x + depth / 2, cy - half)
+                if size == depth:
+                    fill_disc(grid, *centre, depth / 2)
+                else:
+                    fill_box(grid, *centre, depth, size, frame.theta)
+            x += depth + rng.uniform(lo, hi)
+        return (x_end + rng.uniform(0.6, 1.2), rng.uniform(-0.5, 0.5) * half)
+
+
+def _row(span: float, depth: float, lo: float, hi: float, rng) -> list[tuple[float, float]]:
+    """(centre, size) of the obstacles of one clutter row across `span`: cylinders (size
+    `depth`) and short bars, each gap (the first and last to the walls) in [lo, hi]; what a
+    whole obstacle cannot fill is shared out to the obstacles, which grow into bars."""
+    gaps, sizes = [rng.uniform(lo, hi)], []
+    while True:
+        size = depth if rng.random() < 0.5 else rng.uniform(0.25, 0.45)
+        gap = rng.uniform(lo, hi)
+        if sum(gaps) + sum(sizes) + size + gap > span:
+            break
+        sizes.append(size)
+        gaps.append(gap)
+    if not sizes:  # too narrow for one obstacle: a single gap is the whole row
+        return []
+    extra = (span - sum(gaps) - sum(sizes)) / len(sizes)
+    row, y = [], gaps[0]
+    for size, gap in zip(sizes, gaps[1:], strict=True):
+        grown = size + extra if extra > 1e-9 else size
+        row.append((y + grown / 2, grown))
+        y += grown + gap
+    return row
 
 
 @dataclass
