@@ -21,6 +21,7 @@ from netutil import loopback_endpoint
 from waiting import wait_for
 
 from common.grid import save_map
+from common.messages import STATUS_STATES
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 # What works as root on a machine with no network beyond loopback (no sandbox, no GPU, no
@@ -36,7 +37,7 @@ CHROMIUM_ARGS = [
 ]
 WAIT_S = 20.0
 ROBOTS = ("r1", "r2")
-GOAL = (9.0, 6.0)  # in the open room (12 x 8 m), away from both robots' own goals
+GOAL = (6.0, 7.0)  # in the open room (12 x 8 m), over 2 m from the robots' lane (y 4.0-4.6)
 
 pytestmark = [
     pytest.mark.xdist_group("dashboard"),
@@ -115,13 +116,10 @@ def test_the_dashboard_shows_the_robots_move_and_sends_a_goal_where_clicked(
             "#robots tbody tr", "rows => rows.map(r => [...r.cells].map(c => c.textContent))"
         )
         assert sorted(row[0] for row in rows) == list(ROBOTS)
-        assert all(row[1] in ("driving", "shield_slow", "shield_stop") for row in rows), rows
+        assert all(row[1] in STATUS_STATES for row in rows), rows
         assert all(row[7] != "-" for row in rows), rows  # round-trip p99
         page.wait_for_selector("#services tbody tr", timeout=10_000)
         assert "worker/dash-w0" in page.inner_text("#services tbody")
-        # The robots move: r1's pose is not what it was a moment ago.
-        before = _cell(page, "r1", "pose")
-        assert wait_for(lambda: _cell(page, "r1", "pose") != before, 5.0, 0.2), before
         # A click on the map sends the selected robot (r2) a goal there.
         page.click('#robots tr[data-robot="r2"]')
         page.wait_for_selector('#robots tr.selected[data-robot="r2"]')
@@ -145,6 +143,9 @@ def test_the_dashboard_shows_the_robots_move_and_sends_a_goal_where_clicked(
             return abs(x - GOAL[0]) < 0.2 and abs(y - GOAL[1]) < 0.2
 
         assert wait_for(at_the_click, 10.0, 0.2), goal_of_r2()
+        # The robot moves: bound for a goal over 2 m away, its pose changes between reads.
+        before = _cell(page, "r2", "pose")
+        assert wait_for(lambda: _cell(page, "r2", "pose") != before, 10.0, 0.2), before
         time.sleep(1.5)  # past the agent's goal period: the goal stays the clicked one
         assert at_the_click(), goal_of_r2()
         page.screenshot(path=str(tmp_path / "dashboard.png"), full_page=True)

@@ -14,6 +14,7 @@ from rich.console import Console
 from waiting import wait_for
 
 from common.config import AgentZenohSettings, ZenohSettings
+from common.messages import STATUS_STATES
 from common.transport import open_session_retrying
 from sacplanner.commands.goal import make_goal, send_goal
 from sacplanner.commands.top import render
@@ -72,7 +73,7 @@ def test_top_renders_the_fleet_in_100_columns(view):
     r1 = next(line for line in lines if line.strip().startswith("r1 "))
     r2 = next(line for line in lines if line.strip().startswith("r2 "))
     assert lines.index(r1) < lines.index(r2)  # sorted by robot
-    assert any(s in r1 for s in ("driving", "goal_reached", "shield_slow", "shield_stop"))
+    assert any(f" {state} " in r1 for state in STATUS_STATES)
     assert "rtt p99" in text and "worker/top-w0" in text
     console = Console(record=True, width=100)
     console.print(render(view, sort="robot", reverse=True))
