@@ -27,6 +27,7 @@ from robot_agent.agent import AgentSettings, RobotAgent
 from robot_agent.drivers.base import GoalPose
 from robot_agent.recovery import RecoveryMotion, RecoveryMotionParams
 from sacplanner.cli import main
+from sacplanner.commands.health import query_health
 from services.edge import EdgeSettings
 from services.goal_outcome import GoalParams
 from services.progress import ProgressParams
@@ -141,6 +142,12 @@ class Rig:
     robot: object
     agent: RobotAgent
     watched: Watched
+    session: object  # the watcher's
+
+    def goal_health(self, service: str) -> dict:
+        """The edge's `goals` entry of r1 in the health of `service` (worker or waypoint)."""
+        answers = query_health(self.session, [service], WAIT_S)
+        return next(h for h in answers.values() if h["service"] == service)["goals"]["r1"]
 
 
 @contextmanager
@@ -195,7 +202,7 @@ def rig(
             status_hz=5.0,
         )
         agent = stack.enter_context(RobotAgent("r1", sim.robot("r1"), agent_settings))
-        yield Rig(endpoint, sim.robot("r1"), agent, watched)
+        yield Rig(endpoint, sim.robot("r1"), agent, watched, session)
 
 
 def _collect(model, sink: list, watched: Watched):
@@ -235,6 +242,8 @@ def test_facing_a_wall_the_shields_refusals_reach_the_edge_are_no_progress_and_i
         status = w.status_where(lambda s: s.goal_outcome == "reached")
         assert status is not None and status.recoveries >= 1
         assert r.robot.collision is None
+        health = r.goal_health("worker" if edge == "worker" else "waypoint")
+        assert health["outcome"] == "reached" and health["recoveries"] == status.recoveries
 
 
 @pytest.mark.timeout(90)
