@@ -68,6 +68,8 @@ services:
     command: ["router"]
     environment:
       SACP_ZENOH__CONFIG_FILE: /etc/sacplanner/zenoh/router.json5
+      # Zenoh's log level (a refused certificate or login shows at warn).
+      RUST_LOG: ${ZENOH_LOG:-warn}
     volumes:
       - type: bind
         source: ./zenoh/router.json5

@@ -198,6 +198,34 @@ def test_a_robot_certificate_cannot_subscribe_to_another_robots_commands(login7)
     assert spy.received() == set()
 
 
+def test_two_mtls_routers_relay_with_their_certificates_alone(fleet):
+    """A mesh of two routers of router-mtls.json5: B dials A with the router's certificate,
+    and each knows the other by its common name (router), so the mesh needs no more."""
+
+    def router_on(endpoint: str, connect: str | None = None) -> zenoh.Config:
+        config = zenoh.Config.from_file(str(fleet / "router-mtls.json5"))
+        config.insert_json5("listen/endpoints", json.dumps([endpoint]))
+        if connect is not None:
+            config.insert_json5("connect/endpoints", json.dumps([connect]))
+        return config
+
+    a, b = (loopback_endpoint().replace("tcp/", "tls/") for _ in range(2))
+    with ExitStack() as stack:
+        stack.enter_context(zenoh.open(router_on(a)))
+        stack.enter_context(zenoh.open(router_on(b, connect=a)))
+
+        def on(endpoint: str, name: str) -> zenoh.Session:
+            return stack.enter_context(zenoh.open(client_config(endpoint, *identity(fleet, name))))
+
+        r1 = on(a, "r1")
+        robot = Inbox(r1, keys.robot_key("r1", Topic.CMD_VEL))
+        costmap = Inbox(on(b, "costmap"), keys.robot_wildcard(Topic.SCAN))
+        assert put_until(r1, keys.robot_key("r1", Topic.SCAN), costmap), "r1 on A -> B"
+        assert put_until(on(b, "inference"), keys.robot_key("r1", Topic.CMD_VEL), robot)
+        put_for(on(b, "r2"), keys.robot_key("r1", Topic.SCAN))  # across the mesh: still denied
+        assert costmap.received() == {keys.robot_key("r1", Topic.SCAN)}
+
+
 # --- the whole mTLS deployment under prefix fleet7, as local processes ------------------------
 
 

@@ -1,8 +1,14 @@
-"""``sacplanner router``: a Zenoh router in this process (no zenohd needed) until stopped."""
+"""``sacplanner router``: a Zenoh router in this process (no zenohd needed) until stopped.
+
+Zenoh's own log (a refused certificate or login, a link that drops) goes to stderr at the
+level of RUST_LOG, warnings by default.
+"""
 
 from __future__ import annotations
 
 import threading
+
+import zenoh
 
 from common.config import ZenohSettings
 from common.metrics import MetricsSettings, metrics_endpoint
@@ -24,6 +30,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    zenoh.init_log_from_env_or("warn")
     settings = ZenohSettings(listen=args.listen) if args.listen else ZenohSettings()
     stop = threading.Event()
     with stop_on_signals(stop), metrics_endpoint(metrics_settings(args, MetricsSettings())):
