@@ -60,7 +60,7 @@ HOP = Histogram(
 )
 BATCH_SIZE = Histogram(
     "sacp_worker_batch_size",
-    "Robots planned in one pass of a pipeline worker.",
+    "Robots planned in one pass of a pipeline worker or an inference service.",
     ["service_instance"],
     buckets=BATCH_BUCKETS,
 )

@@ -23,6 +23,7 @@ from pydantic import Field
 
 from common.keys import Topic
 from common.messages import Costmap, Name, VelocityCommand, Waypoint, WireModel
+from common.metrics import BATCH_SIZE
 from services.base import COMMAND_QOS, SeqPairs, ServiceSettings, ZenohService
 from services.inference.registry import PLANNER_NAMES
 from services.inference.stage import InferenceStage, Pair, plan_or_each
@@ -126,6 +127,7 @@ class InferenceService(ZenohService):
             if not pairs:
                 return
             self.counters.count("batches")
+            BATCH_SIZE.labels(self.instance).observe(len(pairs))
             commands, failures = plan_or_each(self.stage, pairs)
             if failures:
                 self.counters.count("errors", failures)
