@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -163,19 +164,51 @@ def test_lost_pings_arrive_one_retransmission_timeout_late_and_intact():
 def test_nothing_crosses_a_partition_and_what_waited_comes_right_after():
     imp = Impairment(partition_s=0.4, partition_every_s=1.2)  # down 0.8-1.2 s, 2.0-2.4 s
     with EchoServer() as echo, ImpairedLink(echo.address, imp, imp) as link, _connect(link) as s:
-        pings = []
-        while link.now() < 2.6:
-            sent, received = ping(s)
-            pings.append((sent - link.started_at, received - link.started_at))
-            time.sleep(0.01)
-    outages = [(0.8, 1.2), (2.0, 2.4)]
-    for start, end in outages:
-        arrived = [r for _, r in pings if start + EARLY_S < r < end - EARLY_S]
-        assert arrived == [], f"echoes came during the outage {start}-{end} s"
-        held = [r for t, r in pings if t < end and r > start]  # out when the link went down
-        assert held, f"no ping was under way during the outage {start}-{end} s"
-        assert end - EARLY_S <= min(held) <= end + 0.05  # back as soon as the link is
-    assert link.stats()["uplink"]["held_by_partition"] >= 2
+        pings = _stream_pings(s, link, until_s=2.6, every_s=0.01)
+    for start, end in [(0.8, 1.2), (2.0, 2.4)]:
+        held = np.array([r for t, r in pings if start <= t < end])  # sent while it was down
+        assert len(held) >= 10, f"{len(held)} pings sent during the outage {start}-{end} s"
+        assert held.min() >= end - EARLY_S  # none crossed it
+        assert np.median(held) <= end + 2 * LATE_S  # all came as soon as it was back
+    up = np.array([r - t for t, r in pings if 0.05 <= t < 0.75 or 1.25 <= t < 1.95])
+    assert np.median(up) <= LATE_S  # between outages nothing waits
+    assert link.stats()["uplink"]["held_by_partition"] >= 20
+
+
+def _stream_pings(
+    sock: socket.socket, link: ImpairedLink, until_s: float, every_s: float
+) -> list[tuple[float, float]]:
+    """Timestamped pings sent every `every_s` without waiting for their echoes, until
+    `until_s` s of link time; (sent, received) of each, in link time."""
+    received: list[tuple[float, float]] = []
+
+    def read() -> None:
+        buffer = b""
+        while len(received) < sent_count[0] or not done.is_set():
+            try:
+                chunk = sock.recv(4096)
+            except TimeoutError:  # nothing for a while: look at the counts again
+                continue
+            if not chunk:
+                return
+            buffer += chunk
+            now = time.monotonic()
+            while len(buffer) >= 8:
+                (stamp,), buffer = struct.unpack("<d", buffer[:8]), buffer[8:]
+                received.append((stamp - link.started_at, now - link.started_at))
+
+    sent_count, done = [0], threading.Event()
+    sock.settimeout(0.1)
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    while link.now() < until_s:
+        sock.sendall(struct.pack("<d", time.monotonic()))
+        sent_count[0] += 1
+        time.sleep(every_s)
+    done.set()
+    reader.join(5)
+    assert not reader.is_alive() and len(received) == sent_count[0], "pings were lost"
+    return received
 
 
 def test_the_bandwidth_cap_paces_a_burst():

@@ -114,7 +114,7 @@ class ImpairedPath:
         """When a chunk of `size` bytes read at `arrival` reaches the far end."""
         imp = self.impairment
         start = max(arrival, self._free_at)
-        if imp.is_down(start):
+        if imp.is_down(arrival) or imp.is_down(start):
             self.held_by_partition += 1
             start = imp.next_up(start)
         sent = start + (8.0 * size / imp.bandwidth_bps if imp.bandwidth_bps else 0.0)
