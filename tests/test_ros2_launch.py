@@ -175,9 +175,11 @@ def test_lifecycle_inactive_publishes_nothing_active_drives_deactivating_stops()
         time.sleep(1.0)
         assert rig.ros.twists_between(0.0, time.monotonic()) == [], "inactive: no commands"
         assert rig.agent.metrics.scans_sent == 0 and rig.body.velocity == (0.0, 0.0)
+        assert rig.driver.goal() is None, "inactive: a goal is not taken"
 
         assert manager.change(Transition.TRANSITION_ACTIVATE).success
         assert manager.state() == State.PRIMARY_STATE_ACTIVE
+        rig.ros.send_goal(*GOAL)
         assert wait_until(lambda: rig.body.velocity[0] > 0.2, deadline(10.0)), "never drove"
 
         assert manager.change(Transition.TRANSITION_DEACTIVATE).success

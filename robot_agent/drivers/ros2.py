@@ -307,6 +307,9 @@ class Ros2Driver(Driver):
             self._odom = reading
 
     def _on_goal(self, msg: PoseStamped) -> None:
+        if not self._active:
+            self.log.warning(f"robot {self.robot_id}: inactive: goal on goal_pose ignored")
+            return
         try:
             goal = self.goal_in_planning_frame(msg)
         except FrameError as err:
@@ -397,10 +400,12 @@ class Ros2Driver(Driver):
             self._active = False
         with self._changed:
             self._changed.notify_all()  # release a reader blocked in read_scan
-        for part in self._parts:
-            part.close()
+        # The executor first: it waits for running callbacks (an action goal's loop ends
+        # within its period once closed), so nothing is in them when their owners go.
         self._executor.shutdown()
         self._spinner.join()
+        for part in self._parts:
+            part.close()
         for undo in self._undo:
             undo()
         self.node.destroy_node()

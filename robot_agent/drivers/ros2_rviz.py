@@ -126,30 +126,28 @@ class EdgeViewRelay:
             throttle_duration_sec=5.0,
         )
 
-    def _frame_and_stamp(self):
-        d = self._driver
-        frame = d.frames.planning_frame(d.read_odom().frame_id)
-        return frame, d.node.get_clock().now().to_msg()
-
     def _on_waypoint(self, sample) -> None:
-        if not self._driver.active or not self._due("waypoint"):
+        self._relay(sample, "waypoint", Waypoint, self._publish_waypoint)
+
+    def _on_costmap(self, sample) -> None:
+        self._relay(sample, "costmap", Costmap, self._publish_costmap)
+
+    def _relay(self, sample, what: str, model: type, publish) -> None:
+        """Decode one sample and publish it, if the node is active and `what` is due."""
+        if not self._driver.active or not self._due(what):
             return
         try:
-            waypoint = decode(sample.payload, Waypoint)
+            message = decode(sample.payload, model)
         except MessageError as err:
-            self._malformed("waypoint", err)
+            self._malformed(what, err)
             return
-        frame, stamp = self._frame_and_stamp()
+        d = self._driver
+        frame = d.frames.planning_frame(d.read_odom().frame_id)
+        publish(message, frame, d.node.get_clock().now().to_msg())
+
+    def _publish_waypoint(self, waypoint: Waypoint, frame: str, stamp) -> None:
         self._plan_pub.publish(plan_path(waypoint, frame, stamp))
         self._waypoint_pub.publish(pose_stamped(waypoint.x, waypoint.y, frame, stamp))
 
-    def _on_costmap(self, sample) -> None:
-        if not self._driver.active or not self._due("costmap"):
-            return
-        try:
-            costmap = decode(sample.payload, Costmap)
-        except MessageError as err:
-            self._malformed("costmap", err)
-            return
-        frame, stamp = self._frame_and_stamp()
+    def _publish_costmap(self, costmap: Costmap, frame: str, stamp) -> None:
         self._costmap_pub.publish(occupancy_grid(costmap, frame, stamp))
