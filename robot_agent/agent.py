@@ -591,6 +591,8 @@ class RobotAgent:
         distance = self._distance_to_goal(x, y)
         if distance is not None and distance <= self.settings.goal_tolerance:
             return "goal_reached"
+        if self._goal_fields().get("goal_outcome") in ("aborted", "cancelled"):
+            return "idle"  # its goal is over: it stands, with nothing to do
         return watchdog_state
 
     def _distance_to_goal(self, x: float, y: float) -> float | None:

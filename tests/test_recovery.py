@@ -254,7 +254,7 @@ def test_a_goal_inside_an_obstacle_is_aborted_at_once_and_the_cli_then_sends_one
     border_walls(grid, 0.15)
     fill_box(grid, 4.0, 2.0, 1.6, 1.6)  # a block; its centre is 0.8 m from free floor
     with rig(tmp_path, grid, (1.0, 2.0, 0.0), (4.0, 2.0, 0.0)) as r:
-        status = r.watched.status_where(lambda s: s.goal_outcome == "aborted")
+        status = r.watched.status_where(lambda s: (s.goal_outcome, s.state) == ("aborted", "idle"))
         assert status is not None, r.watched.outcomes()
         assert status.goal_reason == "goal in an obstacle" and status.recoveries == 0
         assert r.watched.outcomes()[0] == "aborted"  # its first verdict
@@ -279,7 +279,9 @@ def test_cancelling_a_goal_stops_the_robot_and_ends_the_goal_cancelled(tmp_path)
         assert wait_for(lambda: r.robot.velocity == (0.0, 0.0), 5, 0.05)
         assert wait_for(lambda: "cancelled" in r.watched.outcomes(), WAIT_S, 0.1)
         stopped_at = r.robot.pose
-        status = r.watched.status_where(lambda s: s.goal_outcome == "cancelled")
+        status = r.watched.status_where(
+            lambda s: (s.goal_outcome, s.state) == ("cancelled", "idle")
+        )
         assert status is not None and status.goal_id == goal_id
         # The edge answers its ticks with stops, and the robot stays where it stopped.
         with r.watched.lock:
