@@ -615,6 +615,12 @@ def test_the_client_config_each_service_reads_is_in_the_image(compose, name):
     assert config_json(config, "transport/auth/usrpwd/user") is None
 
 
+def assert_read_only_files(service: dict[str, Any]) -> None:
+    for volume in service["volumes"]:
+        assert volume["read_only"] is True
+        assert volume["bind"]["create_host_path"] is False, "a missing file must fail, not mkdir"
+
+
 def identity_of(name: str) -> str:
     """The user (secure) or certificate (mtls) a compose service uses."""
     return {SIM: "sim", WORKERS: "worker"}.get(name, name)
@@ -628,9 +634,7 @@ def test_secure_mode_mounts_each_service_its_own_credentials_over_tls(secure, na
     user = identity_of(name)
     assert path == DEPLOY / "zenoh" / "clients" / f"{user}.json5"
     assert service["environment"]["SACP_ZENOH__CONNECT"] == f"tls/{ROUTER}:7447"
-    for volume in service["volumes"]:
-        assert volume["read_only"] is True
-        assert volume["bind"]["create_host_path"] is False, "a missing file must fail, not mkdir"
+    assert_read_only_files(service)
     acl = json5.loads((DEPLOY / "zenoh" / "router-secure.json5").read_text())["access_control"]
     usernames = {u for subject in acl["subjects"] for u in subject.get("usernames", [])}
     assert user in usernames
@@ -649,9 +653,7 @@ def test_mtls_mounts_each_service_its_own_certificate(mtls, name):
     assert host_path(tls["root_ca_certificate"], mounts) == tls_dir / "ca.crt"
     assert host_path(tls["connect_certificate"], mounts) == tls_dir / f"{identity}.crt"
     assert host_path(tls["connect_private_key"], mounts) == tls_dir / f"{identity}.key"
-    for volume in service["volumes"]:
-        assert volume["read_only"] is True
-        assert volume["bind"]["create_host_path"] is False, "a missing file must fail, not mkdir"
+    assert_read_only_files(service)
     acl = json5.loads((DEPLOY / "zenoh" / "router-mtls.json5").read_text())["access_control"]
     names = {n for subject in acl["subjects"] for n in subject.get("cert_common_names", [])}
     assert identity in names

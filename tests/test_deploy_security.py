@@ -359,25 +359,23 @@ def test_the_sim_user_acts_only_as_sim_robots(login):
 needs_bash = pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
 
 
+def run_script(script: Path, out: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        ["bash", str(script), "-o", str(out), *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+
+
 def make_credentials(out: Path, *args: str) -> subprocess.CompletedProcess[str]:
     """make-credentials.sh into `out`, after make-certs.sh made the router's certificate
     there (for a fleet of one: what is under test is the credentials script)."""
     if not (out / "tls" / "router.crt").exists():
-        certs = subprocess.run(
-            ["bash", str(MAKE_CERTS), "-o", str(out), "1"],
-            capture_output=True,
-            text=True,
-            timeout=60,
-            check=False,
-        )
+        certs = run_script(MAKE_CERTS, out, "1")
         assert certs.returncode == 0, certs.stderr
-    return subprocess.run(
-        ["bash", str(MAKE_CREDENTIALS), "-o", str(out), *args],
-        capture_output=True,
-        text=True,
-        timeout=30,
-        check=False,
-    )
+    return run_script(MAKE_CREDENTIALS, out, *args)
 
 
 def read_credentials(path: Path) -> dict[str, str]:
@@ -440,13 +438,7 @@ def test_the_script_rejects_unusable_robot_ids(tmp_path, ids):
 
 @needs_bash
 def test_the_script_needs_the_router_certificate(tmp_path):
-    result = subprocess.run(
-        ["bash", str(MAKE_CREDENTIALS), "-o", str(tmp_path), "2"],
-        capture_output=True,
-        text=True,
-        timeout=30,
-        check=False,
-    )
+    result = run_script(MAKE_CREDENTIALS, tmp_path, "2")
     assert result.returncode == 2 and "run make-certs.sh first" in result.stderr
     assert not (tmp_path / "credentials.txt").exists()
 

@@ -3,7 +3,9 @@
 # (clients identified by user name) and make-certs.sh (identified by their certificate's
 # common name). Sourced, not run.
 #
+#   acl_robots N | ID...                   the array robots: r1..rN or the ids, checked
 #   acl_check_robot_ids ID...              exit 2 with the reason for an unusable robot id
+#   acl_check_prefix PREFIX                exit 2 for a prefix that is no key expression
 #   acl_print SUBJECT_FIELD PREFIX ID...   the `access_control: {...}` block, default deny
 #
 # SUBJECT_FIELD is "usernames" or "cert_common_names": each robot's subject is its id, each
@@ -16,6 +18,17 @@
 
 ACL_SERVICES=(costmap waypoint inference worker)
 ACL_RESERVED=(costmap waypoint inference worker ops router sim robots services health)
+
+acl_robots() { # N | ROBOT_ID... -> the array robots (r1..rN, or the ids), checked
+  robots=()
+  if [ $# -eq 1 ] && [[ "$1" =~ ^[0-9]+$ ]]; then
+    [ "$1" -ge 1 ] || { echo "error: need at least one robot" >&2; exit 2; }
+    for i in $(seq 1 "$1"); do robots+=("r$i"); done
+  else
+    robots=("$@")
+  fi
+  acl_check_robot_ids "${robots[@]}"
+}
 
 acl_check_robot_ids() {
   local id name

@@ -47,7 +47,7 @@ renew=()
 RENEW_WITHIN_S=$((30 * 24 * 3600))
 CA_DAYS=3650
 
-usage() { sed -n '4,21p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//' >&2; exit 2; }
+usage() { sed -n '4,17p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//' >&2; exit 2; }
 
 while getopts "o:p:n:l:v:m:r:h" opt; do
   case "$opt" in
@@ -67,14 +67,7 @@ command -v openssl >/dev/null || { echo "error: needs openssl" >&2; exit 2; }
 [[ "$days" =~ ^-?[0-9]+$ ]] || { echo "error: -v takes a number of days" >&2; exit 2; }
 acl_check_prefix "$prefix"
 
-robots=()
-if [ $# -eq 1 ] && [[ "$1" =~ ^[0-9]+$ ]]; then
-  [ "$1" -ge 1 ] || { echo "error: need at least one robot" >&2; exit 2; }
-  for i in $(seq 1 "$1"); do robots+=("r$i"); done
-else
-  robots=("$@")
-fi
-acl_check_robot_ids "${robots[@]}"
+acl_robots "$@" # -> robots
 
 tls="$out/tls"
 mkdir -p "$tls"

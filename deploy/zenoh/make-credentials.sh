@@ -56,14 +56,7 @@ done
 shift $((OPTIND - 1))
 [ $# -ge 1 ] || usage
 
-robots=()
-if [ $# -eq 1 ] && [[ "$1" =~ ^[0-9]+$ ]]; then
-  [ "$1" -ge 1 ] || { echo "error: need at least one robot" >&2; exit 2; }
-  for i in $(seq 1 "$1"); do robots+=("r$i"); done
-else
-  robots=("$@")
-fi
-acl_check_robot_ids "${robots[@]}"
+acl_robots "$@" # -> robots
 acl_check_prefix "$prefix"
 for file in ca.crt router.crt router.key; do
   [ -f "$out/tls/$file" ] || {
