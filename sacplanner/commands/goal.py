@@ -14,7 +14,6 @@ the edge's or the robot's word that the goal is cancelled.
 
 from __future__ import annotations
 
-import os
 import sys
 import threading
 import time
@@ -74,7 +73,7 @@ def send_cancel(session: zenoh.Session, cancel: GoalCancel, timeout_s: float) ->
 def _publish_once(session, robot_id: str, topic: Topic, message, timeout_s: float) -> bool:
     # Reliable and blocking: unlike a tick's data, a dropped goal or cancel is not replaced.
     publisher = session.declare_publisher(
-        keys.robot_key(robot_id, topic, prefix=_prefix()),
+        keys.robot_key(robot_id, topic, prefix=keys.prefix_from_env()),
         congestion_control=zenoh.CongestionControl.BLOCK,
     )
     try:
@@ -95,7 +94,7 @@ class Watch:
         self._found = threading.Event()
         self.message = None
         self._sub = session.declare_subscriber(
-            keys.robot_key(robot_id, topic, prefix=_prefix()), self._on_sample
+            keys.robot_key(robot_id, topic, prefix=keys.prefix_from_env()), self._on_sample
         )
 
     def _on_sample(self, sample) -> None:
@@ -229,13 +228,8 @@ def _cancelled_status(goal_id: int) -> Callable[[Status], bool]:
 
 
 def _nobody(robot_id: str, topic: Topic) -> None:
-    key = keys.robot_key(robot_id, topic, prefix=_prefix())
+    key = keys.robot_key(robot_id, topic, prefix=keys.prefix_from_env())
     print(
         f"sacplanner goal: nobody subscribes to {key} (is the edge running: `sacplanner serve`?)",
         file=sys.stderr,
     )
-
-
-def _prefix() -> str:
-    """The deployment's key prefix: SACP_KEY_PREFIX, as the services read it."""
-    return os.environ.get("SACP_KEY_PREFIX", keys.DEFAULT_PREFIX)
