@@ -75,6 +75,7 @@ class LatencyWatchdog:
         self.max_command_age = max_command_age
         self.limits = limits or DriveLimits()
         self.last_drop: DropReason | None = None
+        self.oldest_accepted = 0.0  # the highest age on arrival of a command accepted, s
         self._command: VelocityCommand | None = None
         self._accepted_at = 0.0
         self._last_seq: int | None = None
@@ -96,6 +97,7 @@ class LatencyWatchdog:
             self._accepted_at = now
             self._last_seq = cmd.seq
             self._dropped_stale_since_accept = False
+            self.oldest_accepted = max(self.oldest_accepted, now - cmd.stamp)
             return True
         if reason is DropReason.STALE:
             self._dropped_stale_since_accept = True

@@ -17,10 +17,12 @@ ratios are taken against.
 
 Per cell: goals reached, collisions, mean time to goal and its ratio to the baseline (per
 robot, mean over the robots that reached in both), the share of robot time stopped by the
-watchdog (stopped_timeout / _stale / _session), commands dropped as stale, the median round
-trip, the least clearance from the footprint to a static obstacle (walls, C2's box; not
-pedestrians or other robots), shield interventions (entries into shield_slow / shield_stop)
-and the share of time the shield held the robot, and commands the latency guard slowed.
+watchdog (stopped_timeout / _stale / _session), commands dropped as stale, the oldest
+command applied (and ``stale_applied``: robots that applied one older than their age limit),
+the median round trip, the least clearance from the footprint to a static obstacle (walls,
+C2's box; not pedestrians or other robots), shield interventions (entries into shield_slow /
+shield_stop) and the share of time the shield held the robot, and commands the latency
+guard slowed.
 
 A robot has its cell's ``--max-time`` to reach its goal, and is given up earlier when it has
 not moved 5 cm in ``--stall-s`` (a link too slow for its commands to be followed). The run
@@ -86,6 +88,8 @@ CELL_KEYS = (
     "time_ratio",
     "watchdog_stopped_share",
     "stale_dropped",
+    "stale_applied",
+    "oldest_applied_ms",
     "rtt_p50_ms",
     "min_clearance_m",
     "shield_interventions",
@@ -423,6 +427,8 @@ def robot_figures(rid: str, robot, agent, clearance, started: float, ended: floa
         "shield_interventions": shield_entries,
         "stale_dropped": agent.metrics.dropped["stale"],
         "accepted": agent.metrics.accepted,
+        "oldest_applied_ms": round(1000 * agent.watchdog.oldest_accepted, 1),
+        "age_limit_ms": round(1000 * agent.watchdog.max_command_age, 1),
         "guard_slowed": agent.latency_guard.slowed,
         "rtt_p50_ms": round(1000 * float(np.median(ages)), 1) if ages.size else None,
         "min_clearance_m": clearance.minimum(points),
@@ -496,6 +502,8 @@ def cell_figures(
         if driven
         else None,
         "stale_dropped": sum(r["stale_dropped"] for r in robots),
+        "stale_applied": sum(r["oldest_applied_ms"] > r["age_limit_ms"] for r in robots),
+        "oldest_applied_ms": max(r["oldest_applied_ms"] for r in robots),
         "rtt_p50_ms": round(float(np.median(rtts)), 1) if rtts else None,
         "min_clearance_m": min(clearances) if clearances else None,
         "shield_interventions": sum(r["shield_interventions"] for r in robots),
@@ -516,6 +524,7 @@ def aims(cells: list[dict]) -> dict[str, Any]:
         parted = [c for c in mine if c["partition"] == [2.0, 10.0]]
         verdicts[mode] = {
             "all_cells_all_reached_no_collision": all(everyone),
+            "no_stale_command_applied": all(c["stale_applied"] == 0 for c in mine),
             "rtt100_loss5_all_reached_ratio_ge_0.7": (
                 None
                 if not target
@@ -548,9 +557,10 @@ def flat_figures(figures: dict[str, Any]) -> dict[str, Any]:
         flat[name] = (
             f"reached {c['reached']}/{c['robots']}, collisions {c['collisions']}, "
             f"time {c['mean_time_s']} s (x{c['time_ratio']}), stopped "
-            f"{c['watchdog_stopped_share']}, stale {c['stale_dropped']}, rtt {c['rtt_p50_ms']} "
-            f"ms, clearance {c['min_clearance_m']} m, shield {c['shield_interventions']}, "
-            f"slowed {c['guard_slowed']}"
+            f"{c['watchdog_stopped_share']}, stale {c['stale_dropped']} dropped "
+            f"{c['stale_applied']} applied (oldest {c['oldest_applied_ms']} ms), "
+            f"rtt {c['rtt_p50_ms']} ms, clearance {c['min_clearance_m']} m, "
+            f"shield {c['shield_interventions']}, slowed {c['guard_slowed']}"
         )
     for mode, verdict in figures["aims"].items():
         flat |= {f"aim_{mode}_{key}": value for key, value in verdict.items()}
