@@ -38,6 +38,7 @@ LONG_MODULES = (
     "test_system.py",
     "test_ros2_shim.py",
     "test_teacher.py",
+    "test_stress_bench.py",
 )
 
 
