@@ -8,6 +8,7 @@ directions delayed, lossy (retransmitted), or cut off for a while.
 
 from __future__ import annotations
 
+import queue
 import time
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
@@ -18,9 +19,12 @@ import zenoh
 from edgeutil import edge_in_thread
 from netutil import loopback_endpoint
 
+from common import keys
+from common.codec import decode
 from common.config import AgentZenohSettings, ZenohSettings
-from common.messages import VelocityCommand
-from common.transport import open_session, wait_until
+from common.keys import Topic
+from common.messages import Odometry, VelocityCommand
+from common.transport import open_session, open_session_retrying, wait_until
 from robot_agent.agent import STOPPED_STATES, AgentSettings, RobotAgent
 from robot_agent.watchdog import LatencyWatchdog
 from sacplanner.link.impairment import Impairment
@@ -58,6 +62,11 @@ def edge() -> Iterator[str]:
     )
     with edge_in_thread(settings, wait_s=WAIT_S):
         yield endpoint
+
+
+def _drain(q: queue.SimpleQueue) -> list:
+    """Everything in `q` now, in order."""
+    return [q.get() for _ in range(q.qsize())]
 
 
 class RecordingWatchdog(LatencyWatchdog):
@@ -105,7 +114,16 @@ def linked_robot(edge_endpoint: str, uplink: Impairment, downlink: Impairment):
 
 def test_a_delay_within_the_command_age_keeps_the_robot_driving(edge):
     delay = Impairment(delay_s=0.02, jitter_s=0.01)  # each way: 20..60 ms a round trip
-    with linked_robot(edge, delay, delay) as rig:
+    reported: queue.SimpleQueue[float] = queue.SimpleQueue()  # odometry's round_trip_s
+    observer = AgentZenohSettings(mode="client", connect=[edge])  # the edge routes for it
+    with (
+        open_session_retrying(observer, timeout_s=WAIT_S) as session,
+        linked_robot(edge, delay, delay) as rig,
+    ):
+        session.declare_subscriber(
+            keys.robot_key("r1", Topic.ODOM),
+            lambda sample: reported.put(decode(sample.payload, Odometry).round_trip_s),
+        )
         x0 = rig.robot.pose[0]
         assert wait_until(
             lambda: rig.advanced(0.3, x0) and rig.agent.metrics.accepted >= 10,
@@ -113,6 +131,8 @@ def test_a_delay_within_the_command_age_keeps_the_robot_driving(edge):
         )
         assert rig.agent.state == "driving"
     m = rig.agent.metrics
+    round_trips = [r for r in _drain(reported) if r is not None]
+    assert round_trips and min(round_trips) >= 0.02  # what the edge plans ahead by
     assert min(m.latencies) >= 0.02  # every command really came through the link, both ways
     assert max(rig.watchdog.accepted_ages) <= MAX_AGE
     assert m.dropped_stale <= m.accepted // 4  # a busy machine may push a few past the limit
