@@ -713,12 +713,13 @@ class RobotAgent:
         except MessageError as err:
             self._reject("malformed", f"malformed goal rejected: {err}")
             return
+        driver_goal = self.driver.goal()  # outside our lock: the driver may take its own
         with self._lock:
             if goal.robot_id != self.robot_id or goal.goal_id <= self._goal_id:
                 return
             pose = GoalPose(goal.x, goal.y, goal.yaw, goal.frame_id)
             self._operator_goal = self._goal = pose
-            self._driver_goal_then = self.driver.goal()
+            self._driver_goal_then = driver_goal
             self._goal_id = goal.goal_id
             self._result, self._cancelled = None, None
         log.info(
