@@ -23,6 +23,7 @@ from common.transport import open_session_retrying
 from robot_agent.agent import AgentSettings
 from robot_agent.latency_guard import LatencyGuard, LatencyGuardSettings
 from robot_agent.watchdog import LatencyWatchdog
+from services.costmap.stage import CostmapStage
 from services.edge import EdgeSettings
 from services.latency_compensation import MAX_HORIZON_S, compensate, predict_pose
 
@@ -111,21 +112,9 @@ def test_the_pose_is_predicted_along_the_unicycle_arc():
     assert predict_pose(0.0, 0.0, 3.0, 0.0, 1.0, 1.0)[2] == pytest.approx(4.0 - 2 * math.pi)
 
 
-def _costmap(v: float = 0.5, w: float = 0.0) -> Costmap:
-    return Costmap(
-        robot_id="r1",
-        seq=1,
-        stamp=0.0,
-        resolution=0.05,
-        origin_x=-4.0,
-        origin_y=-4.0,
-        data=np.zeros((160, 160), np.uint8),
-        robot_x=0.0,
-        robot_y=0.0,
-        robot_yaw=0.0,
-        robot_v=v,
-        robot_w=w,
-    )
+def _scan(seq: int, stamp: float) -> LaserScan:
+    lidar = LidarParams()
+    return lidar.to_laserscan("r1", seq, stamp, np.full(lidar.beams, np.inf, np.float32))
 
 
 def _odometry(round_trip_s: float | None, seq: int = 1, stamp: float = 0.0) -> Odometry:
@@ -143,18 +132,13 @@ def _odometry(round_trip_s: float | None, seq: int = 1, stamp: float = 0.0) -> O
 
 
 def test_compensation_moves_only_the_robots_pose_and_never_beyond_its_horizon():
-    costmap = _costmap()
+    costmap = CostmapStage().update(_scan(1, 0.0), _odometry(None))  # at (0, 0), 0.5 m/s
     moved = compensate(costmap, _odometry(0.2))
     assert moved.robot_x == pytest.approx(0.1) and moved.robot_y == 0.0
     assert np.array_equal(moved.data, costmap.data) and moved.origin_x == costmap.origin_x
     assert compensate(costmap, _odometry(None)) is costmap  # nothing reported: as scanned
     far = compensate(costmap, _odometry(30.0))
     assert far.robot_x == pytest.approx(0.5 * MAX_HORIZON_S)
-
-
-def _scan(seq: int, stamp: float) -> LaserScan:
-    lidar = LidarParams()
-    return lidar.to_laserscan("r1", seq, stamp, np.full(lidar.beams, np.inf, np.float32))
 
 
 @pytest.mark.timeout(30)
