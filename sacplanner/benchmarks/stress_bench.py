@@ -281,6 +281,13 @@ def run(args) -> dict[str, Any]:
         "cells": results,
         "aims": aims(results),
         "settings": {
+            "quick": args.quick,
+            "delays_ms": args.delays_ms,
+            "jitter_ms": args.jitter_ms,
+            "losses": args.losses,
+            "partitions": args.partitions,
+            "bandwidths_mbps": args.bandwidths_mbps,
+            "mitigations": args.mitigations,
             "scenarios": args.scenarios,
             "robots_per_scenario": args.robots_per_scenario,
             "planner": args.planner,
