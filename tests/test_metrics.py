@@ -123,3 +123,13 @@ def test_a_taken_metrics_port_fails_at_start():
 def test_the_endpoint_is_off_without_a_port():
     with metrics_endpoint(MetricsSettings()) as port:
         assert port is None
+
+
+def test_each_worker_of_serve_gets_its_own_metrics_port():
+    from services.supervisor import worker_settings
+
+    settings = EdgeSettings(metrics=MetricsSettings(port=9464, addr="0.0.0.0"))
+    ports = [worker_settings(settings, k).metrics for k in range(3)]
+    assert [m.port for m in ports] == [9464, 9465, 9466]
+    assert {m.addr for m in ports} == {"0.0.0.0"}
+    assert worker_settings(EdgeSettings(), 1).metrics.port is None  # off stays off
