@@ -103,34 +103,33 @@ def agent_readings(
         yield counter(
             "watchdog_stops", "Times the watchdog stopped the robot, by cause.", n, state=stop
         )
-    for name in WATCHDOG_STATES:
-        yield gauge(
-            "watchdog_state",
-            "1 for the watchdog's state now.",
-            float(name == watchdog_state),
-            state=name,
-        )
-        yield counter(
-            "watchdog_seconds",
-            "Time in each watchdog state.",
-            metrics.watchdog_durations.get(name, 0.0),
-            state=name,
-        )
-    for name in STATUS_STATES:
-        yield gauge(
-            "state", "1 for the agent's Status state now.", float(name == state), state=name
-        )
-        yield counter(
-            "state_seconds",
-            "Time in each Status state.",
-            metrics.state_durations.get(name, 0.0),
-            state=name,
-        )
+    yield from _states(robot, "watchdog", "watchdog's", WATCHDOG_STATES, watchdog_state,
+                       metrics.watchdog_durations)  # fmt: skip
+    yield from _states(robot, "", "Status", STATUS_STATES, state, metrics.state_durations)
     for outcome in FINISHED:
         yield counter(
             "goals", "Goals finished, by outcome.", goals.outcomes[outcome], outcome=outcome
         )
     yield counter("recoveries", "Recoveries run, all goals together.", goals.recoveries)
+
+
+def _states(
+    robot: dict[str, str],
+    kind: str,
+    whose: str,
+    states: tuple[str, ...],
+    now: str,
+    durations: Mapping[str, float],
+) -> Iterator[Reading]:
+    """sacp_agent_{kind}_state: 1 for the state now, and sacp_agent_{kind}_seconds: the
+    time in each state (without a kind: sacp_agent_state, sacp_agent_state_seconds)."""
+    gauge, seconds = (f"{kind}_state", f"{kind}_seconds") if kind else ("state", "state_seconds")
+    for name in states:
+        labels = {**robot, "state": name}
+        yield Reading(f"sacp_agent_{gauge}", "gauge", f"1 for the {whose} state now.", labels,
+                      float(name == now))  # fmt: skip
+        yield Reading(f"sacp_agent_{seconds}", "counter", f"Time in each {whose} state.",
+                      labels, durations.get(name, 0.0))  # fmt: skip
 
 
 def _with_zero(counts: Mapping[str, float], names: tuple[str, ...]) -> dict[str, float]:

@@ -70,21 +70,27 @@ def _ms(seconds: float | None) -> str:
     return "-" if seconds is None else f"{1000 * seconds:.0f}"
 
 
+def _table(title: str, caption: str, texts: tuple[str, ...], figures: tuple[str, ...]) -> Table:
+    """A compact table: text columns on the left (never wrapped), figures right-aligned."""
+    t = Table(title=title, caption=caption, box=box.SIMPLE_HEAD, pad_edge=False)
+    for name in texts:
+        t.add_column(name, no_wrap=True)
+    for name in figures:
+        t.add_column(name, justify="right")
+    return t
+
+
 def robots_table(robots: dict[str, RobotView], sort: str, reverse: bool) -> Table:
     now = time.monotonic()
     order = sorted(robots.values(), key=SORT_KEYS[sort], reverse=reverse)
     arrow = "v" if reverse else "^"
-    t = Table(
-        title=f"robots ({len(robots)}), sorted by {sort} {arrow}",
-        box=box.SIMPLE_HEAD,
-        pad_edge=False,
-        caption="to goal m | cmd age ms | rtt p99 ms (round trip) | shield interventions | "
+    t = _table(
+        f"robots ({len(robots)}), sorted by {sort} {arrow}",
+        "to goal m | cmd age ms | rtt p99 ms (round trip) | shield interventions | "
         "watchdog stops | recoveries",
+        ("robot", "state", "goal"),
+        ("to goal", "age", "rtt p99", "shield", "wdog", "recov", "seen"),
     )
-    for name in ("robot", "state", "goal", "to goal", "age", "rtt p99",
-                 "shield", "wdog", "recov", "seen"):  # fmt: skip
-        left = name in ("robot", "state", "goal")
-        t.add_column(name, justify="left" if left else "right", no_wrap=left)
     for view in order:
         s = view.status
         if s is None:
@@ -111,17 +117,13 @@ def _seen(now: float, view: RobotView) -> str:
 
 
 def services_table(services: dict[str, dict[str, Any]]) -> Table:
-    t = Table(
-        title=f"services ({len(services)})",
-        box=box.SIMPLE_HEAD,
-        pad_edge=False,
-        caption="adm: admitted/capacity | tick: cost of a robot tick, ms | sent: published | "
+    t = _table(
+        f"services ({len(services)})",
+        "adm: admitted/capacity | tick: cost of a robot tick, ms | sent: published | "
         "rej: rejected inputs | ref: refused ticks | drop: stale or late ticks",
+        ("service/instance",),
+        ("up", "robots", "owned", "adm", "tick", "sent", "rej", "ref", "drop"),
     )
-    for name in ("service/instance", "up", "robots", "owned", "adm", "tick",
-                 "sent", "rej", "ref", "drop"):  # fmt: skip
-        first = name == "service/instance"
-        t.add_column(name, justify="left" if first else "right", no_wrap=first)
     for key, h in sorted(services.items()):
         admission = h.get("admission") or {}
         capacity = admission.get("capacity")
