@@ -34,7 +34,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import time
 from collections.abc import Iterator
@@ -313,17 +312,11 @@ def edge_serving(planner: str, compensation: bool) -> Iterator[str]:
     from sacplanner.benchmarks.fleet_bench import PinnedEdge, wait_for_edge
 
     endpoint = loopback_endpoint()
-    previous = os.environ.get("SACP_LATENCY_COMPENSATION")
-    os.environ["SACP_LATENCY_COMPENSATION"] = "true" if compensation else "false"
-    try:
-        edge = PinnedEdge(
-            endpoint, ["--workers", "1", "--planner", planner, "--instance", EDGE_INSTANCE]
-        )
-    finally:
-        if previous is None:
-            os.environ.pop("SACP_LATENCY_COMPENSATION")
-        else:
-            os.environ["SACP_LATENCY_COMPENSATION"] = previous
+    edge = PinnedEdge(
+        endpoint,
+        ["--workers", "1", "--planner", planner, "--instance", EDGE_INSTANCE],
+        env={"SACP_LATENCY_COMPENSATION": "true" if compensation else "false"},
+    )
     try:
         observer = ZenohSettings(listen=[], connect=[endpoint])
         with open_session_retrying(observer, timeout_s=30) as session:
