@@ -10,14 +10,14 @@ import time
 
 import numpy as np
 import pytest
-from edgeutil import edge_in_thread
+from edgeutil import edge_in_thread, worker_in_thread
 from netutil import loopback_endpoint
 
 from common import keys
 from common.codec import decode, encode
 from common.config import ZenohSettings
 from common.keys import Topic
-from common.messages import Costmap, LaserScan, Odometry, VelocityCommand
+from common.messages import Costmap, Goal, LaserScan, Odometry, VelocityCommand
 from common.robot import DriveLimits, LidarParams
 from common.transport import open_session_retrying
 from robot_agent.agent import AgentSettings
@@ -25,6 +25,7 @@ from robot_agent.latency_guard import LatencyGuard, LatencyGuardSettings
 from robot_agent.watchdog import LatencyWatchdog
 from services.costmap.stage import CostmapStage
 from services.edge import EdgeSettings
+from services.inference.stage import STOP_GOAL_REACHED
 from services.latency_compensation import MAX_HORIZON_S, compensate, predict_pose
 
 LIMITS = DriveLimits()
@@ -141,6 +142,35 @@ def test_compensation_moves_only_the_robots_pose_and_never_beyond_its_horizon():
     assert far.robot_x == pytest.approx(0.5 * MAX_HORIZON_S)
 
 
+def _first_answer(endpoint: str, topic: Topic, kind: type, goal: Goal | None = None):
+    """Robot r1 (alive, 0.5 m/s at the origin, reporting a 0.3 s round trip) ticks at the
+    edge on `endpoint` until it answers on `topic`; the first answer."""
+    answers: queue.Queue = queue.Queue()
+    with open_session_retrying(ZenohSettings(listen=[], connect=[endpoint]), timeout_s=5) as s:
+        token = s.liveliness().declare_token(keys.robot_alive_key("r1"))  # kept: r1 is alive
+        s.declare_subscriber(
+            keys.robot_key("r1", topic), lambda sample: answers.put(decode(sample.payload, kind))
+        )
+        deadline = time.monotonic() + 10
+        seq = 0
+        while time.monotonic() < deadline:
+            seq += 1
+            if goal is not None:
+                s.put(keys.robot_key("r1", Topic.GOAL), encode(goal))
+            s.put(keys.robot_key("r1", Topic.ODOM), encode(_odometry(0.3, seq, 0.2 * seq)))
+            s.put(keys.robot_key("r1", Topic.SCAN), encode(_scan(seq, 0.2 * seq)))
+            try:
+                answer = answers.get(timeout=0.2)
+                break
+            except queue.Empty:
+                continue
+        else:
+            answer = None
+        token.undeclare()
+    assert answer is not None, f"no {topic} came back"
+    return answer
+
+
 @pytest.mark.timeout(30)
 @pytest.mark.parametrize("compensation", [True, False])
 def test_the_costmap_service_publishes_the_predicted_pose_when_compensating(compensation):
@@ -150,27 +180,25 @@ def test_the_costmap_service_publishes_the_predicted_pose_when_compensating(comp
         instance="compensation",
         latency_compensation=compensation,
     )
-    costmaps: queue.Queue[Costmap] = queue.Queue()
-    with (
-        edge_in_thread(settings, only=["costmap"]),
-        open_session_retrying(ZenohSettings(listen=[], connect=[endpoint]), timeout_s=5) as s,
-    ):
-        token = s.liveliness().declare_token(keys.robot_alive_key("r1"))  # kept: r1 is alive
-        s.declare_subscriber(
-            keys.robot_key("r1", Topic.COSTMAP),
-            lambda sample: costmaps.put(decode(sample.payload, Costmap)),
-        )
-        got = None
-        deadline = time.monotonic() + 10
-        seq = 0
-        while got is None and time.monotonic() < deadline:
-            seq += 1
-            s.put(keys.robot_key("r1", Topic.ODOM), encode(_odometry(0.3, seq, 0.2 * seq)))
-            s.put(keys.robot_key("r1", Topic.SCAN), encode(_scan(seq, 0.2 * seq)))
-            try:
-                got = costmaps.get(timeout=0.2)
-            except queue.Empty:
-                continue
-        token.undeclare()
-    assert got is not None, "no costmap came back"
+    with edge_in_thread(settings, only=["costmap"]):
+        got = _first_answer(endpoint, Topic.COSTMAP, Costmap)
     assert got.robot_x == pytest.approx(0.15 if compensation else 0.0)
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("compensation", [True, False])
+def test_a_compensating_worker_plans_from_the_predicted_pose(compensation):
+    # 0.4 m short of the goal at 0.5 m/s with a 0.3 s round trip: predicted 0.15 m on, within
+    # the 0.3 m goal tolerance, so a compensating worker answers "goal reached".
+    endpoint = loopback_endpoint()
+    settings = EdgeSettings(
+        zenoh=ZenohSettings(listen=[endpoint]),
+        instance="compensation",
+        planner="sp",
+        extra_planners=[],
+        latency_compensation=compensation,
+    )
+    goal = Goal(robot_id="r1", stamp=0.0, x=0.4, y=0.0, goal_id=1)
+    with worker_in_thread(settings):
+        command = _first_answer(endpoint, Topic.CMD_VEL, VelocityCommand, goal)
+    assert command.planner == (STOP_GOAL_REACHED if compensation else "sp")
