@@ -6,10 +6,10 @@ from __future__ import annotations
 import io
 import json
 import logging
+import select
 import signal
 import subprocess
 import sys
-import time
 
 import pytest
 from netutil import loopback_endpoint
@@ -109,26 +109,20 @@ def test_an_unknown_log_format_is_refused(restore_logging):
 @pytest.mark.timeout(60)
 def test_a_command_logs_json_lines_that_parse_line_by_line():
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "sacplanner.cli",
-            "--log-format",
-            "json",
-            "router",
-            "--listen",
-            loopback_endpoint(),
-        ],
+        [sys.executable, "-m", "sacplanner.cli", "--log-format", "json", "router",
+         "--listen", loopback_endpoint()],
         stderr=subprocess.PIPE,
         stdout=subprocess.DEVNULL,
         text=True,
-    )
+    )  # fmt: skip
     try:
-        time.sleep(3.0)  # let it start and log; its lines are read after it stopped
+        ready, _, _ = select.select([proc.stderr], [], [], 30.0)  # its first line: listening
+        first = proc.stderr.readline() if ready else ""
     finally:
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=20)
-    lines = [line for line in err.splitlines() if line.strip()]
+        _, rest = proc.communicate(timeout=20)
+    lines = [line for line in (first + rest).splitlines() if line.strip()]
     assert lines, "the router logged nothing"
     parsed = [json.loads(line) for line in lines]  # every line is one JSON object
     assert all(set(entry) == KEYS and entry["process"] == "router" for entry in parsed)
+    assert any("listening" in entry["event"] for entry in parsed)
