@@ -112,5 +112,4 @@ def test_an_operators_goal_replaces_the_robots_own_and_stays(fleet, view):
 
     assert wait_for(planned_to_it, WAIT_S, 0.1)
     # The agent re-sends its goal every second: now the operator's, not the first one.
-    with pytest.raises(AssertionError):
-        assert wait_for(lambda: not planned_to_it(), 2.5, 0.1)
+    assert not wait_for(lambda: not planned_to_it(), 2.5, 0.1), view.robots()["r2"].goal
