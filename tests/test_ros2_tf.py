@@ -40,6 +40,9 @@ pytestmark = [pytest.mark.timeout(40), *ROS2_MARKS]
 STATIC_QOS = QoSProfile(
     depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
 )
+ROSOUT_QOS = QoSProfile(
+    depth=1000, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+)
 MAP_FROM_ODOM = Pose2D(2.0, -1.0, math.pi / 2)
 
 
@@ -160,7 +163,8 @@ def test_with_a_map_the_edge_gets_the_pose_from_map_to_odom_and_the_odometry():
 def test_goals_in_another_frame_are_transformed_or_refused_with_a_clear_error():
     logs: list[Log] = []
     with lone_driver({}) as driver, spinning_node("test_goals") as node:
-        node.create_subscription(Log, "/rosout", logs.append, 100)
+        # /rosout keeps its latest lines for late joiners (transient local): none is missed.
+        node.create_subscription(Log, "/rosout", logs.append, ROSOUT_QOS)
         goals = node.create_publisher(PoseStamped, "goal_pose", 1)
         assert wait_until(lambda: goals.get_subscription_count() > 0, deadline())
 
