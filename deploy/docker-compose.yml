@@ -157,7 +157,8 @@ services:
         limits: { cpus: "1.0", memory: 1536m }
     healthcheck:
       <<: *healthcheck
-      test: ["CMD", "sacplanner", "health", "--service", "worker", "--timeout", "5"]
+      # --this-host: this replica's own workers (with --scale edge=N the others answer too).
+      test: ["CMD", "sacplanner", "health", "--service", "worker", "--this-host", "--timeout", "5"]
 
   # Simulated robots: `--profile sim up --scale sim-robot=N`. Each replica is one robot in its
   # own simulated world; its id is sim-<container hostname>, unique per replica.

@@ -56,10 +56,14 @@ MAX_REJECT_REASONS = 64  # distinct `rejected` keys kept; the rest add up under 
 REJECT_LOG_PERIOD_S = 1.0  # at most one warning per reason per period: floods stay readable
 
 
+def host_chunk() -> str:
+    """This host's name as the start of a key chunk (what default instance names begin with)."""
+    return re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname())[:40]
+
+
 def default_instance() -> str:
     """Host and process id as a key chunk, so instances on one mesh do not collide."""
-    raw = f"{socket.gethostname()}-{os.getpid()}"
-    return re.sub(r"[^A-Za-z0-9_-]", "-", raw)[-64:]
+    return f"{host_chunk()}-{os.getpid()}"
 
 
 class ServiceSettings(SacpSettings):

@@ -28,6 +28,7 @@ from robot_agent.agent import AgentSettings, RobotAgent
 from sacplanner.cli import main as cli_main
 from sacplanner.commands.health import pipeline_names
 from services.admission import Admission, AdmissionParams
+from services.base import host_chunk
 from services.costmap.stage import CostmapStage
 from services.edge import SERVICE_NAMES, EdgeSettings, make_stages
 from services.sharding import WORKER_SERVICE, Membership, owners
@@ -419,9 +420,9 @@ def test_ticks_arriving_while_a_batch_is_prepared_share_its_forward_pass(budget_
             )
         put(robots[0], keys.Topic.ODOM, odom(robots[0]))
         put(robots[0], keys.Topic.SCAN, scan(robots[0]))
-        assert wait_for(lambda: len(commands) == 3, WAIT_S)
+        assert wait_for(lambda: len(commands) == 3, WAIT_S), worker.counters.snapshot()
         assert sorted(commands) == robots
-        assert worker.counters.snapshot()["batches"] == batches
+        assert worker.counters.snapshot()["batches"] == batches, worker.counters.snapshot()
 
 
 def test_a_worker_decodes_the_ticks_of_its_own_robots_only():
@@ -448,3 +449,17 @@ def test_a_worker_decodes_the_ticks_of_its_own_robots_only():
             assert rejected() == 1
             for token in tokens:
                 token.undeclare()
+
+
+def test_a_replicas_healthcheck_counts_its_own_hosts_workers_only(capsys):
+    """Replicas of the edge share a mesh: `health --this-host` passes on this host's
+    workers (default names <host>-<pid>...), not on another replica's."""
+    endpoint = loopback_endpoint()
+    ask = ["health", "--service", "worker", "--this-host", "--connect", endpoint]
+    with _router(endpoint), _worker(endpoint, "another-host-123-w0"):
+        assert cli_main([*ask, "--timeout", "2"]) == 1
+        assert cli_main(["health", "--service", "worker", "--connect", endpoint]) == 0
+        with _worker(endpoint, f"{host_chunk()}-{os.getpid()}-w0"):
+            assert cli_main([*ask, "--timeout", "10"]) == 0
+    out = capsys.readouterr()
+    assert "worker: no answer" in out.err

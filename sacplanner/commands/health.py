@@ -4,6 +4,10 @@ Prints each instance's health as one JSON line. Exit code 0 only if every asked 
 (default: costmap, waypoint and inference) answered, and every instance that answered
 says it is serving; 1 otherwise. Keys are under SACP_KEY_PREFIX, as the services' are.
 
+``--this-host`` counts only the instances this host runs (their default names begin with
+the host's name): a replica's own healthcheck when several edge replicas share a mesh,
+each of which would otherwise pass on the others' workers.
+
 ``--router`` asks no service: exit 0 once a session reaches a Zenoh router (the router
 container's own healthcheck, which runs before any service is up).
 """
@@ -21,6 +25,7 @@ import zenoh
 from common import keys
 from common.config import AgentZenohSettings
 from common.transport import open_session_retrying
+from services.base import host_chunk
 from services.edge import SERVICE_NAMES
 from services.sharding import WORKER_SERVICE
 
@@ -52,6 +57,12 @@ def register(sub) -> None:
         action="store_true",
         help="only check that a Zenoh router answers (a link to it opens); ask no service",
     )
+    p.add_argument(
+        "--this-host",
+        action="store_true",
+        help="count only this host's instances (default names <host>-<pid>...): a replica's "
+        "own healthcheck",
+    )
     p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for answers")
     p.set_defaults(func=run)
 
@@ -61,9 +72,11 @@ def query_health(
     names: Sequence[str],
     timeout_s: float,
     prefix: str = keys.DEFAULT_PREFIX,
+    instance_prefix: str = "",
 ) -> dict[str, dict[str, Any]]:
-    """Health of every instance that answered, by "service/instance"; asks again until each
-    of `names` (at least one service, when `names` is empty) answered or `timeout_s` passed."""
+    """Health of every instance that answered, by "service/instance" (only those whose
+    name begins with `instance_prefix`); asks again until each of `names` (at least one
+    service, when `names` is empty) answered or `timeout_s` passed."""
     deadline = time.monotonic() + timeout_s
     selector = keys.service_health_wildcard(prefix=prefix)
     answers: dict[str, dict[str, Any]] = {}
@@ -74,7 +87,9 @@ def query_health(
         for reply in session.get(selector, timeout=min(remaining, 1.0)):
             if reply.ok is None:
                 continue
-            answers[_instance_of(str(reply.ok.key_expr))] = _parse(reply.ok.payload.to_bytes())
+            instance = _instance_of(str(reply.ok.key_expr))
+            if instance.split("/", 1)[1].startswith(instance_prefix):
+                answers[instance] = _parse(reply.ok.payload.to_bytes())
         if answers and set(names) <= {health.get("service") for health in answers.values()}:
             return answers
         time.sleep(min(RETRY_S, max(0.0, deadline - time.monotonic())))
@@ -131,7 +146,8 @@ def run(args) -> int:
             if args.router:
                 return _router_answers(session)
             left = max(0.0, args.timeout - (time.monotonic() - started))
-            answers = query_health(session, names, left, prefix)
+            mine = f"{host_chunk()}-" if args.this_host else ""
+            answers = query_health(session, names, left, prefix, mine)
     except (TimeoutError, zenoh.ZError) as err:
         print(f"sacplanner health: {err}", file=sys.stderr)
         return 1
