@@ -346,7 +346,8 @@ def _wait_for_inference(session, edge: PinnedEdge) -> None:
     (a worker's instance is EDGE_INSTANCE-w<k>)."""
     from common import keys
 
-    selector = keys.service_alive_wildcard(prefix=keys.DEFAULT_PREFIX)
+    # The edge and the agents read SACP_KEY_PREFIX from the environment: so does this.
+    selector = keys.service_alive_wildcard(prefix=keys.prefix_from_env())
     deadline = time.monotonic() + EDGE_START_TIMEOUT_S
     while time.monotonic() < deadline:
         edge.check_running()
@@ -364,9 +365,10 @@ def _of_edge(instance: str) -> bool:
 
 def _edge_counters(session) -> dict[str, Any]:
     """What the edge itself dropped during the whole run, from its health."""
+    from common import keys
     from sacplanner.commands.health import query_health
 
-    answers = query_health(session, [], timeout_s=5.0)
+    answers = query_health(session, [], timeout_s=5.0, prefix=keys.prefix_from_env())
     ours = [h for key, h in answers.items() if _of_edge(key.split("/")[-1])]
     return {
         "edge_dropped_stale": sum(h.get("dropped_stale", 0) for h in ours),
