@@ -41,6 +41,12 @@ def register(sub) -> None:
         action="store_true",
         help="behind the robot agent's safety shield, as deployed (not the policy's own score)",
     )
+    p.add_argument(
+        "--recoveries",
+        action="store_true",
+        help="with --shield: also the edge's progress checking and recovery behaviours, as "
+        "deployed (training.recovering)",
+    )
     p.add_argument("--device", default="auto")
     p.set_defaults(func=run)
 
@@ -88,7 +94,14 @@ def run(args) -> int:
     except (PolicyFileError, FileNotFoundError) as err:
         print(f"sacplanner eval: {err}", file=sys.stderr)
         return 2
-    if args.shield:
+    if args.recoveries and not args.shield:
+        print("sacplanner eval: --recoveries needs --shield (as deployed)", file=sys.stderr)
+        return 2
+    if args.recoveries:
+        from training.recovering import recovering_actor
+
+        act, name = recovering_actor(act), f"{name} + shield + recoveries"
+    elif args.shield:
         act, name = shielded_actor(act), f"{name} + shield"
     with Progress(transient=True) as bar:
         task = bar.add_task("eval", total=args.episodes)
@@ -101,7 +114,11 @@ def run(args) -> int:
             args.family,
             lambda n: bar.update(task, completed=n),
         )
-    rep = report(results, args.seed) | {"policy": name, "shield": args.shield}
+    rep = report(results, args.seed) | {
+        "policy": name,
+        "shield": args.shield,
+        "recoveries": args.recoveries,
+    }
     if args.policy is not None:
         # Names the weights evaluated, so a report left beside a replaced model is caught.
         rep["policy_sha256"] = hashlib.sha256(args.policy.read_bytes()).hexdigest()
