@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import os
 import re
 import signal
 import subprocess
@@ -16,6 +17,7 @@ import torch
 
 from common.host import cpu_model
 from common.polar import StateParams
+from services.inference.checkpoint import PolicyFileError
 from services.inference.policy import NetworkConfig, SACPolicy, policy_blob
 from training.agent import AgentConfig, SACAgent
 from training.augment import random_shift
@@ -268,13 +270,35 @@ def test_a_run_records_each_machine_it_trained_on(tmp_path):
     resumed.run(resume=True)
     assert resumed.record().machines == [here]  # the same machine is listed once
     # The checkpoint as another host would have left it: this machine comes after it.
-    ckpt = torch.load(resumed.ckpt_path, weights_only=False)
+    ckpt = torch.load(resumed.ckpt_path, weights_only=True)  # plain data only
     ckpt["machines"] = [here.model_dump() | {"cpu": "another CPU", "conv_precision": "bf16"}]
     torch.save(ckpt, resumed.ckpt_path)
     moved = Trainer(replace(cfg, episodes=8), tmp_path / "run", seed=1)
     moved.run(resume=True)
     machines = read_recorded_policy(tmp_path / "run" / "policy.pt").record.machines
     assert [m.cpu for m in machines] == ["another CPU", cpu_model()]
+
+
+class _MakesDirectory:
+    """Unpickled, it would make a directory: the proof that its code ran."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.mkdir, (str(self.marker),))
+
+
+def test_a_checkpoint_that_would_run_code_is_refused_on_resume(tmp_path):
+    cfg = _tiny_config(2, demo_episodes=0, bc_pretrain_updates=0, random_episodes=2)
+    Trainer(cfg, tmp_path / "run", seed=1).run()
+    trainer = Trainer(replace(cfg, episodes=4), tmp_path / "run", seed=1)
+    ckpt = torch.load(trainer.ckpt_path, weights_only=True)
+    marker = tmp_path / "the-code-ran"
+    torch.save(ckpt | {"recent": _MakesDirectory(marker)}, trainer.ckpt_path)
+    with pytest.raises(PolicyFileError, match="nothing of it ran"):
+        trainer.load_checkpoint()
+    assert not marker.exists()
 
 
 def test_a_buffer_of_some_fields_stores_and_samples_only_those(tmp_path):

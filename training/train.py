@@ -7,7 +7,6 @@ import csv
 import json
 import logging
 import os
-import pickle
 import time
 from pathlib import Path
 
@@ -15,6 +14,7 @@ import numpy as np
 import torch
 
 from common.host import cpu_model
+from services.inference.checkpoint import PolicyFileError, load_plain
 from services.inference.policy import policy_blob
 from training.agent import SACAgent
 from training.demos import Expert
@@ -133,7 +133,7 @@ class Trainer:
             "wall_s": self.wall_s,
             "recent": self.recent,
             "phase": self.phase,
-            "rng": pickle.dumps(self.rng.bit_generator.state),
+            "rng": json.dumps(self.rng.bit_generator.state),  # plain data: weights_only loads it
             "env_index": [env._index for env in self.envs],
             "torch_rng": torch.get_rng_state(),
             "csv_rows": self._csv_rows,
@@ -155,14 +155,19 @@ class Trainer:
     def load_checkpoint(self) -> bool:
         if not self.ckpt_path.exists():
             return False
-        state = torch.load(self.ckpt_path, map_location=self.device, weights_only=False)
+        state = load_plain(self.ckpt_path, self.device, "a training checkpoint")
         self.agent.load_state_dict(state["agent"])
         self.replay.restore(state["replay"])
         self.demos.restore(state["demos"])
         self.labels.restore(state.get("labels", {"size": 0, "ptr": 0}))
         self.episodes, self.env_steps = state["episodes"], state["env_steps"]
         self.wall_s, self.recent, self.phase = state["wall_s"], state["recent"], state["phase"]
-        self.rng.bit_generator.state = pickle.loads(state["rng"])
+        if not isinstance(state["rng"], str):
+            raise PolicyFileError(
+                f"{self.ckpt_path}: its generator state is a pickle (a checkpoint written "
+                "before they were plain JSON): not unpickled; start the run anew"
+            )
+        self.rng.bit_generator.state = json.loads(state["rng"])
         torch.set_rng_state(state["torch_rng"])
         self._truncate_csv(state["csv_rows"])
         # A run resumed elsewhere lists each machine it trained on, in order.

@@ -102,21 +102,26 @@ def policy_file_blob(weights: dict[str, torch.Tensor], meta: PolicyMeta, trainin
     return {"weights": weights, "policy_meta": meta.model_dump(mode="json"), "training": training}
 
 
-def read_policy_file(path: str | Path, device: str | torch.device = "cpu") -> PolicyFile:
-    """A policy file of either form; ``PolicyFileError`` where it is none or its metadata
-    is wrong."""
-    path = Path(path)
+def load_plain(path: str | Path, device: str | torch.device, what: str) -> object:
+    """``torch.load`` of a file that may hold only tensors and plain data;
+    ``PolicyFileError`` naming the call a crafted file asks for (none of it runs)."""
     try:
         # Runs since they recorded their machines hold torch.__version__, a str subclass.
         with torch.serialization.safe_globals([TorchVersion]):
-            blob = torch.load(path, map_location=device, weights_only=True)
+            return torch.load(path, map_location=device, weights_only=True)
     except UnpicklingError as exc:
         wanted = re.search(r"GLOBAL (\S+)", str(exc))
         raise PolicyFileError(
             f"{path}: refused: loading it would call {wanted.group(1) if wanted else 'code'}, "
-            "and a policy file holds only tensors and plain data (not unpickled: nothing of "
-            "it ran)"
+            f"and {what} holds only tensors and plain data (not unpickled: nothing of it ran)"
         ) from exc
+
+
+def read_policy_file(path: str | Path, device: str | torch.device = "cpu") -> PolicyFile:
+    """A policy file of either form; ``PolicyFileError`` where it is none or its metadata
+    is wrong."""
+    path = Path(path)
+    blob = load_plain(path, device, "a policy file")
     if isinstance(blob, dict) and {"weights", "policy_meta"} <= blob.keys():
         meta = validated(
             path, "policy_meta", lambda: PolicyMeta.model_validate(blob["policy_meta"])
