@@ -106,6 +106,22 @@ class JsonFormatter(logging.Formatter):
         return json.dumps(entry, default=str)
 
 
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever `sys.stderr` is when a record comes, not the one at set-up (a
+    thread that logs after a test swapped or closed its stderr writes to the current one)."""
+
+    def __init__(self) -> None:
+        super().__init__(sys.stderr)
+
+    @property
+    def stream(self) -> TextIO:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value: TextIO) -> None:
+        pass  # always the current sys.stderr
+
+
 def setup_logging(
     level: int = logging.INFO,
     log_format: str | None = None,
@@ -120,7 +136,7 @@ def setup_logging(
     log_format = log_format or os.environ.get(FORMAT_VARIABLE) or "text"
     if log_format not in LOG_FORMATS:
         raise ValueError(f"log format {log_format!r}: choose from {', '.join(LOG_FORMATS)}")
-    handler = logging.StreamHandler(stream or sys.stderr)
+    handler = logging.StreamHandler(stream) if stream is not None else _StderrHandler()
     handler.setFormatter(
         JsonFormatter(process) if log_format == "json" else TextFormatter(text_format)
     )
