@@ -15,7 +15,7 @@ EXTRA_OF_MODULE = {
     "aiohttp": "edge",
     "plotly": "edge",
     "gymnasium": "train",
-    "rich": "train",
+    "rich": "edge",
     "matplotlib": "train",
 }
 
