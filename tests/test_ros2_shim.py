@@ -193,6 +193,11 @@ def test_a_bad_agent_parameter_is_refused_naming_it(capsys):
     assert agent_cli(["agent", "--driver", "sim", "--ros-args", "-p", "x:=1"]) == 2
 
 
+def test_a_bad_qos_name_fails_the_start_saying_why():
+    with pytest.raises(RuntimeError, match="configure failed: QoS reliability must be"):
+        Ros2Driver("r1", {"scan_reliability": "sometimes"})
+
+
 def test_scans_wait_for_fresh_odometry_and_a_fast_lidar_is_brought_down_to_the_scan_rate():
     clock = ManualClock()
     driver = Ros2Driver("r1", {"scan_rate_hz": 5.0, "max_odom_age_s": 0.3}, clock=clock)

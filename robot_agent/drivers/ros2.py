@@ -100,7 +100,13 @@ class _AgentNode(LifecycleNode):
         super().__init__(name, **kwargs)
 
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
-        self._driver._configure()
+        try:
+            self._driver._configure()
+        except ValueError as err:  # a bad parameter value (a QoS name, ...)
+            self._driver.failure = str(err)
+            self.get_logger().error(f"configure failed: {err}")
+            self._driver._cleanup()
+            return TransitionCallbackReturn.FAILURE
         return super().on_configure(state)
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -182,12 +188,14 @@ class Ros2Driver(Driver):
         self._undo: list[Callable[[], None]] = []  # run at close
         self._cmd_pub = self._status_pub = None
         self.agent: RobotAgent | None = None
+        self.failure = "see the node's log"  # why the latest transition failed
         if self.params.autostart:
             for transition in (self.node.trigger_configure, self.node.trigger_activate):
                 if transition() != TransitionCallbackReturn.SUCCESS:
                     self.node.destroy_node()
                     rclpy.try_shutdown(context=self._context)
-                    raise RuntimeError(f"{node_name}: {transition.__name__} failed (see log)")
+                    step = transition.__name__.removeprefix("trigger_")
+                    raise RuntimeError(f"{node_name}: {step} failed: {self.failure}")
         self._executor = MultiThreadedExecutor(num_threads=SPIN_THREADS, context=self._context)
         self._executor.add_node(self.node)
         self._spinner = threading.Thread(target=self._spin, name=f"{node_name}-spin", daemon=True)
