@@ -37,6 +37,9 @@ LONG_MODULES = (
     "test_deploy_smoke.py",
     "test_system.py",
     "test_ros2_shim.py",
+    "test_ros2_launch.py",
+    "test_ros2_action.py",
+    "test_thin_install.py",
     "test_teacher.py",
     "test_stress_bench.py",
 )
