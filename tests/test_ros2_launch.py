@@ -139,6 +139,30 @@ def test_the_launch_command_with_the_jackal_params_drives_a_ros_robot_to_a_goal(
         assert f"[{NAMESPACE[1:]}.sacp_agent]: robot j100: agent started" in output
 
 
+def test_the_generated_interfaces_are_built_once_from_their_definitions():
+    from nav2_msgs.action import NavigateToPose
+    from tf2_msgs.msg import TFMessage
+
+    done = subprocess.run(
+        [sys.executable, str(ROS2_DIR / "build_interfaces.py")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 0, done.stderr
+    assert "tf2_msgs: up to date" in done.stdout and "nav2_msgs: up to date" in done.stdout
+    # The types carry the fields of their definitions (and so of the upstream types).
+    assert list(TFMessage.get_fields_and_field_types()) == ["transforms"]
+    assert NavigateToPose.Feedback.get_fields_and_field_types() == {
+        "current_pose": "geometry_msgs/PoseStamped",
+        "navigation_time": "builtin_interfaces/Duration",
+        "estimated_time_remaining": "builtin_interfaces/Duration",
+        "number_of_recoveries": "int16",
+        "distance_remaining": "float",
+    }
+    assert NavigateToPose.Result.TF_ERROR == 9002 and NavigateToPose.Result.UNKNOWN == 9000
+
+
 class Lifecycle:
     """A lifecycle manager's view of one node: its change_state and get_state services."""
 
