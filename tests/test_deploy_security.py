@@ -346,6 +346,19 @@ def test_goal_results_reach_their_robot_and_cancels_come_from_it_or_ops_only(log
     assert all(cancel not in e.received(DENIED) for e in edges)
 
 
+def test_an_operators_goal_reaches_its_robot_and_the_workers_plan_reaches_ops(login):
+    goal = keys.robot_key("r1", Topic.GOAL)
+    assert put_until(login("ops"), goal, Inbox(login("r1"), goal))  # sacplanner goal, dashboard
+    plan = keys.robot_key("r1", Topic.WAYPOINT)
+    assert put_until(
+        login("worker"), plan, Inbox(login("ops"), keys.robot_wildcard(Topic.WAYPOINT))
+    )
+    # Another robot's goals stay out of reach: r2 cannot read r1's.
+    theirs = Inbox(login("r2"), goal)
+    put_for(login("ops"), goal)
+    assert theirs.received(DENIED) == set()
+
+
 def test_the_sim_user_acts_only_as_sim_robots(login):
     costmap = Inbox(login("costmap"), keys.robot_wildcard(Topic.SCAN))
     sim = login("sim")

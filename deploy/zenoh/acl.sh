@@ -69,10 +69,11 @@ _acl_robot_rules() { # prefix rule-prefix robot-key-chunk
   _acl_rule "$p-publish" ingress put "$k/robot/$r/scan" "$k/robot/$r/odom" \
     "$k/robot/$r/status" "$k/robot/$r/goal" "$k/robot/$r/planner" "$k/robot/$r/cancel"
   _acl_rule "$p-token" ingress liveliness_token "$k/alive/robot/$r"
+  # Its own goal key too: an operator's goal (sacplanner goal, the dashboard) comes on it.
   _acl_rule "$p-command-subscribe" ingress declare_subscriber "$k/robot/$r/cmd_vel" \
-    "$k/robot/$r/refusal" "$k/robot/$r/goal_result" "$k/robot/$r/cancel"
+    "$k/robot/$r/refusal" "$k/robot/$r/goal_result" "$k/robot/$r/cancel" "$k/robot/$r/goal"
   _acl_rule "$p-command-receive" egress put "$k/robot/$r/cmd_vel" "$k/robot/$r/refusal" \
-    "$k/robot/$r/goal_result" "$k/robot/$r/cancel"
+    "$k/robot/$r/goal_result" "$k/robot/$r/cancel" "$k/robot/$r/goal"
 }
 
 _acl_service_rules() { # prefix name "subscribed topics" "published topics"
@@ -120,7 +121,9 @@ EOF
   _acl_service_rules "$k" inference "costmap waypoint planner" cmd_vel
   echo '      // Pipeline workers: the three stages of a robot in one process; they share the'
   echo '      // robots by watching the liveliness tokens of the workers.'
-  _acl_service_rules "$k" worker "scan odom goal cancel planner" "cmd_vel refusal goal_result"
+  # (waypoint: the plan, sent only while an operator's view subscribes to it)
+  _acl_service_rules "$k" worker "scan odom goal cancel planner" \
+    "cmd_vel refusal goal_result waypoint"
   _acl_rule worker-watch-workers ingress declare_liveliness_subscriber,liveliness_query \
     "$k/alive/service/worker/*"
   _acl_rule worker-see-workers egress liveliness_token "$k/alive/service/worker/*"
