@@ -10,11 +10,15 @@ from this process.
 
 from __future__ import annotations
 
+import ast
+import importlib.metadata
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
+import tomllib
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -117,15 +121,20 @@ def test_agent_help_works_and_commands_that_need_an_extra_name_it(thin: Path):
     listing = run_in(thin, "sacplanner", "--help")
     assert listing.returncode == 0, listing.stderr
     assert "serve" in listing.stdout and "needs the `sim` extra" in listing.stdout
-    for argv, extra in (
-        (["serve", "--workers", "1"], "sim"),
-        (["train", "--episodes", "3"], "train"),
-        (["agent", "--driver", "sim", "--duration", "1"], "sim"),
+    for argv in (
+        ["serve", "--workers", "1"],
+        ["train", "--episodes", "3"],
+        ["agent", "--driver", "sim", "--duration", "1"],
     ):
         refused = run_in(thin, "sacplanner", *argv)
         assert refused.returncode == 2, (argv, refused.stderr)
-        assert f"pip install 'sacplanner[{extra}]'" in refused.stderr, (argv, refused.stderr)
         assert "Traceback" not in refused.stderr
+        # It names the missing module, the extra that brings it, and the one with them all.
+        found = re.search(r"\(module '(\w+)' is not installed\)", refused.stderr)
+        assert found, (argv, refused.stderr)
+        extra = EXTRA_OF_MODULE[found.group(1)]
+        assert f"pip install 'sacplanner[{extra}]'" in refused.stderr, (argv, refused.stderr)
+        assert "'sacplanner[train]' for every extra" in refused.stderr
     # Without the ROS 2 wheels the ros2 driver says where rclpy comes from.
     no_ros = run_in(thin, "sacplanner", "agent", "--driver", "ros2", "--duration", "1")
     assert no_ros.returncode == 2 and "pip install .[ros2]" in no_ros.stderr, no_ros.stderr
@@ -150,3 +159,31 @@ def test_with_the_sim_extra_a_simulated_robot_from_it_drives_against_an_edge(
     assert summary["accepted"] > 5 and summary["collision"] is None, summary
     # In 5 s at up to 0.5 m/s the robot is well on its way along x to the goal, 8 m off.
     assert summary["pose"][0] > OPEN_START[0] + 0.5, summary
+
+
+def test_every_module_an_extra_brings_is_known_with_that_extra():
+    """The hint of a missing extra (sacplanner.extras) agrees with pyproject.toml."""
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    extra_of_dist = {}
+    for extra in ("sim", "edge", "train"):  # the first extra listing a package brings it
+        for requirement in project["optional-dependencies"][extra]:
+            name = re.split(r"[=<>\[;\s]", requirement)[0].lower().replace("_", "-")
+            if name != project["name"]:  # an extra that includes another
+                extra_of_dist.setdefault(name, extra)
+    dists = importlib.metadata.packages_distributions()
+    imported = set()
+    for package in PACKAGES:
+        for path in (ROOT / package).rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, ast.Import):
+                    imported |= {alias.name.split(".")[0] for alias in node.names}
+                elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                    imported.add(node.module.split(".")[0])
+    checked = 0
+    for module in sorted(imported):
+        for dist in dists.get(module, []):
+            extra = extra_of_dist.get(dist.lower().replace("_", "-"))
+            if extra is not None:
+                checked += 1
+                assert EXTRA_OF_MODULE.get(module) == extra, (module, dist, extra)
+    assert checked >= len(EXTRA_OF_MODULE)
