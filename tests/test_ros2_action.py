@@ -124,7 +124,7 @@ def test_a_cancel_mid_route_stops_the_robot_and_the_edge_drops_the_goal():
         assert distance_to(rig.body, FAR_GOAL) > 1.0
 
 
-def test_a_goal_the_edge_cannot_reach_is_aborted_with_its_reason():
+def test_a_goal_the_edge_cannot_reach_is_aborted_with_its_reason_and_the_next_one_goes():
     with navigation() as (rig, nav):
         # Beyond the largest canvas the edge plans on without a map: it has no plan at once.
         handle = nav.send(START[0] + UNPLANNABLE_M, START[1])
@@ -134,6 +134,9 @@ def test_a_goal_the_edge_cannot_reach_is_aborted_with_its_reason():
         assert "no plan" in outcome.result.error_msg, outcome.result.error_msg
         assert rig.body.collision is None
         assert distance_to(rig.body, START[:2]) < 0.1, "it never set off"
+        # The next goal is a goal of its own: reached, whatever became of the one before.
+        outcome = nav.result(nav.send(*GOAL), DRIVE_S + 5)
+        assert outcome.status == GoalStatus.STATUS_SUCCEEDED, outcome.result.error_msg
 
 
 def test_a_goal_in_a_frame_tf_does_not_know_is_aborted_as_a_tf_error():

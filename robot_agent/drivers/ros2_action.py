@@ -77,6 +77,7 @@ class NavigateToPoseServer:
         d.log.info(
             f"robot {d.robot_id}: navigate_to_pose ({goal.x:.2f}, {goal.y:.2f}) in {goal.frame_id}"
         )
+        taken = False
         while True:
             if d.closed or d.agent is None or not d.active:
                 handle.abort()
@@ -91,7 +92,8 @@ class NavigateToPoseServer:
                 handle.abort()
                 return Result(error_code=Result.UNKNOWN, error_msg="replaced by a newer goal")
             followed, goal_id, fields = d.agent.goal_status()
-            if followed not in (None, goal):  # an operator's goal (`sacplanner goal`)
+            taken = taken or followed == goal  # the agent takes a new goal within goal_period_s
+            if taken and followed != goal:  # then an operator's (`sacplanner goal`) replaced it
                 handle.abort()
                 return Result(error_code=Result.UNKNOWN, error_msg="replaced by a newer goal")
             if followed == goal and fields.get("goal_id") == goal_id:
