@@ -56,7 +56,7 @@ from common.transport import is_connected, open_session_retrying
 from robot_agent.drivers.base import Driver, GoalPose, SensorFrame
 from robot_agent.latency_guard import LatencyGuard, LatencyGuardSettings
 from robot_agent.recovery import RecoveryMotion, RecoveryMotionParams
-from robot_agent.shield import SafetyShield
+from robot_agent.shield import SafetyShield, planner_verdict
 from robot_agent.telemetry import GoalTally, RecentRoundTrips, agent_readings
 from robot_agent.watchdog import DEFAULT_COMMAND_TIMEOUT, DEFAULT_MAX_COMMAND_AGE, LatencyWatchdog
 
@@ -522,10 +522,12 @@ class RobotAgent:
             self.watchdog.set_session(edge_ok)
             v, w, watchdog_state = self.watchdog.output(now, odom.v, odom.w, self._control_period)
             v, w = self._recovery_or_cancel(v, w, watchdog_state, odom)
-            shield_state = "clear"
+            shield_state = verdict = "clear"
             if self.shield is not None:
+                asked = (v, w)
                 v, w, shield_state = self.shield.filter(v, w, (odom.x, odom.y, odom.yaw))
-            verdicts = (self._shield_verdict, shield_state)
+                verdict = planner_verdict(asked, (v, w), shield_state, self.shield.limits)
+            verdicts = (self._shield_verdict, verdict)
             self._shield_verdict = max(verdicts, key=SHIELD_SEVERITY.index)
             state = self._status_state(watchdog_state, shield_state, odom.x, odom.y)
             self.metrics.watchdog_durations[watchdog_state] += elapsed

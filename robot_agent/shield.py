@@ -56,6 +56,7 @@ MAX_ARC_SAMPLES = 200
 # by more than this: stops a point sitting on the margin from blocking every motion.
 DEPTH_TOLERANCE = 1e-3
 STEER_STEP = 0.2  # rad/s between the turn rates a refused command may creep on instead
+HELD_FRACTION = 0.05  # of the top speeds: a command slowed below this is a robot held
 
 
 def scan_points(scan: LaserScan) -> np.ndarray:
@@ -71,6 +72,23 @@ def scan_points(scan: LaserScan) -> np.ndarray:
     r, a = ranges[valid], angles[valid]
     in_sensor = np.stack([r * np.cos(a), r * np.sin(a)], axis=-1)
     return to_world_frame(in_sensor, scan.sensor_x, scan.sensor_y, scan.sensor_yaw)
+
+
+def planner_verdict(
+    command: tuple[float, float],
+    applied: tuple[float, float],
+    state: ShieldState,
+    limits: DriveLimits,
+) -> ShieldState:
+    """The shield's verdict as the edge should hear it (Odometry.shield): a motion it slowed
+    to under HELD_FRACTION of the top speeds holds the robot as a refusal does, so it is
+    reported as one (``shield_stop``): the edge counts it as no progress."""
+    if state != "shield_slow" or command == (0.0, 0.0):
+        return state
+    v, w = applied
+    if abs(v) < HELD_FRACTION * limits.v_max and abs(w) < HELD_FRACTION * limits.w_max:
+        return "shield_stop"
+    return state
 
 
 class SafetyShield:

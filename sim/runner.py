@@ -32,6 +32,7 @@ from common.gridpath import path_length
 from common.messages import RECOVERY_PLANNER_PREFIX, Goal, LaserScan, Odometry, ShieldVerdict
 from common.robot import CONTROL_PERIOD_S, DriveLimits, LidarParams
 from robot_agent.recovery import RecoveryMotion, RecoveryMotionParams
+from robot_agent.shield import planner_verdict
 from services.costmap.stage import CostmapStage
 from services.goal_outcome import GoalParams, GoalSupervisor, review_goal
 from services.inference.planners.base import LocalPlanner
@@ -225,9 +226,10 @@ class ClosedLoop:
             if self.shield is not None:
                 # The scan is this tick's, taken where the robot stands: no motion to undo.
                 self.shield.set_scan(scan)
+                asked = (v_cmd, w_cmd)
                 v_cmd, w_cmd, state = self.shield.filter(v_cmd, w_cmd)
                 res.shield_ticks += state != "clear"
-                self._verdict = state
+                self._verdict = planner_verdict(asked, (v_cmd, w_cmd), state, self.limits)
             front = self.world.nearest_front_obstacle(
                 self.robot.x,
                 self.robot.y,

@@ -8,6 +8,7 @@ import json
 import numpy as np
 
 from sacplanner.cli import main
+from services.progress import ProgressParams
 from training.env import EnvParams
 from training.evaluate import run_episodes, shielded_actor
 from training.recovering import recovering_actor
@@ -38,8 +39,10 @@ def test_held_by_the_shield_the_robot_backs_off_only_with_the_recoveries():
     recovering = applied_commands(recovering_actor)
     reversed_at = np.flatnonzero(recovering[:, 0] < 0.0)
     assert len(reversed_at) > 0  # back_off
-    stopped = np.flatnonzero(recovering[: reversed_at[0], 0] == 0.0)
-    assert len(stopped) >= 5  # it stood (the shield refusing) before it was declared stuck
+    # Before that it stood, held by the shield (under 5% of top speed), long enough to be
+    # declared stuck on the refusals.
+    held = np.abs(recovering[: reversed_at[0], 0]) < 0.05 * 0.5
+    assert held[-ProgressParams().max_refused_ticks :].all()
 
 
 def test_eval_with_recoveries_needs_the_shield_and_reports_both(tmp_path, capsys):

@@ -21,11 +21,12 @@ from common.codec import decode
 from common.config import AgentZenohSettings, ZenohSettings
 from common.grid import OccupancyGrid, empty_grid, save_map
 from common.messages import GoalResult, Odometry, Status, VelocityCommand
-from common.robot import LidarParams
+from common.robot import DriveLimits, LidarParams
 from common.transport import open_session_retrying
 from robot_agent.agent import AgentSettings, RobotAgent
 from robot_agent.drivers.base import GoalPose
 from robot_agent.recovery import RecoveryMotion, RecoveryMotionParams
+from robot_agent.shield import planner_verdict
 from sacplanner.cli import main
 from sacplanner.commands.health import query_health
 from services.edge import EdgeSettings
@@ -95,6 +96,17 @@ def test_turn_to_free_turns_towards_the_sector_with_the_farthest_return():
 def test_wait_stands_still():
     _, commands = drive(RecoveryMotion(), "wait", (0.0, 0.0, 0.0), 1.0)
     assert set(commands) == {(0.0, 0.0)}
+
+
+def test_a_command_the_shield_slows_to_a_stand_is_reported_to_the_edge_as_refused():
+    limits = DriveLimits()
+    turn = (0.0, -1.18)  # a turn on the spot the shield lets through at 0.05 rad/s
+    assert planner_verdict(turn, (0.0, -0.05), "shield_slow", limits) == "shield_stop"
+    assert planner_verdict(turn, (0.0, -0.3), "shield_slow", limits) == "shield_slow"
+    assert planner_verdict((0.5, 0.0), (0.125, 0.0), "shield_slow", limits) == "shield_slow"
+    assert planner_verdict((0.5, 0.0), (0.5, 0.0), "clear", limits) == "clear"
+    assert planner_verdict((0.0, 0.0), (0.0, 0.0), "clear", limits) == "clear"
+    assert planner_verdict((0.5, 0.0), (0.0, 0.0), "shield_stop", limits) == "shield_stop"
 
 
 # --- end to end -------------------------------------------------------------------------------

@@ -16,7 +16,7 @@ import numpy as np
 
 from common.messages import ROBOT_RECOVERIES, Waypoint
 from robot_agent.recovery import RecoveryMotion
-from robot_agent.shield import SafetyShield
+from robot_agent.shield import SafetyShield, planner_verdict
 from services.goal_outcome import GoalParams, GoalSupervisor
 from training.env import PolarNavEnv
 
@@ -51,8 +51,9 @@ class _Robot:
             if waypoint.recovery == "sp_handoff":
                 v, w = (float(a) for a in planned_by_sp(env))
         self.shield.set_scan(scan)  # taken where the robot stands: no motion to undo
-        v, w, self.verdict = self.shield.filter(v, w)
-        return v, w
+        v_out, w_out, state = self.shield.filter(v, w)
+        self.verdict = planner_verdict((v, w), (v_out, w_out), state, self.shield.limits)
+        return v_out, w_out
 
     def _waypoint(self, env: PolarNavEnv, t: float) -> Waypoint:
         ep = env.episode
