@@ -14,8 +14,10 @@ imports `private_ros_domain` (an autouse fixture) and carries `ROS2_MARKS`.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import os
 import random
 import threading
 import time
@@ -74,11 +76,23 @@ def deadline(seconds: float = WAIT_S) -> float:
     return time.monotonic() + seconds
 
 
+def _session_domain() -> int:
+    """1..100: the xdist workers of one run take consecutive domains from a base the run
+    draws (no two of them share one: their nodes would hear each other's /scan and
+    /cmd_vel); a run without xdist draws one."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    run = os.environ.get("PYTEST_XDIST_TESTRUNUID")
+    if not worker.startswith("gw") or run is None:
+        return random.SystemRandom().randint(1, 100)
+    base = int(hashlib.sha256(run.encode()).hexdigest(), 16) % 100
+    return 1 + (base + int(worker[2:])) % 100
+
+
 @pytest.fixture(scope="session", autouse=True)
 def private_ros_domain() -> Iterator[None]:
     """A ROS 2 domain of this session's own, discovered on localhost only (read at init)."""
     with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 100)))
+        patch.setenv("ROS_DOMAIN_ID", str(_session_domain()))
         patch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
         patch.setenv("ROS_STATIC_PEERS", "")
         yield
