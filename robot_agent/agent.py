@@ -249,6 +249,7 @@ class RobotAgent:
         self._driver_goal_then: GoalPose | None = None  # the driver's goal when it came
         self.recovery = RecoveryMotion(s.recovery, s.robot.limits)
         self._shield_verdict: ShieldVerdict = "clear"  # the worst since the last scan sent
+        self._last_verdict: ShieldVerdict = "clear"  # of the last control tick
         self._result: GoalResult | None = None  # the edge's latest verdict on the goal
         self._cancelled: int | None = None  # goal cancelled: the robot stands until a new one
         self._last_warning: dict[str, float] = {}
@@ -527,6 +528,7 @@ class RobotAgent:
                 asked = (v, w)
                 v, w, shield_state = self.shield.filter(v, w, (odom.x, odom.y, odom.yaw))
                 verdict = planner_verdict(asked, (v, w), shield_state, self.shield.limits)
+            self._last_verdict = verdict
             verdicts = (self._shield_verdict, verdict)
             self._shield_verdict = max(verdicts, key=SHIELD_SEVERITY.index)
             state = self._status_state(watchdog_state, shield_state, odom.x, odom.y)
@@ -575,7 +577,8 @@ class RobotAgent:
             self.recovery.stop()
             return self.settings.robot.limits.ramp(odom.v, odom.w, 0.0, 0.0, self._control_period)
         if watchdog_state == "driving" and cmd.planner.startswith(RECOVERY_PLANNER_PREFIX):
-            return self.recovery.command(cmd.planner.removeprefix(RECOVERY_PLANNER_PREFIX), pose)
+            name = cmd.planner.removeprefix(RECOVERY_PLANNER_PREFIX)
+            return self.recovery.command(name, pose, self._last_verdict == "shield_stop")
         self.recovery.stop()
         self.recovery.record(pose)
         return v, w

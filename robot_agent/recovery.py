@@ -11,7 +11,8 @@ rate) and its raw scan.
   has just been is where it fitted), or straight back if it has not moved yet.
 - ``turn_to_free``: turn in place towards the direction, of ``sectors`` around it, whose
   nearest scan return is farthest (capped at ``free_range_m``), the heading sector left
-  out (it is what the robot is stuck facing).
+  out (it is what the robot is stuck facing); the shorter way round, or, once the shield
+  refuses that (a corner would sweep into something), the other way.
 - ``wait``: stand still, for a moving obstacle to go by.
 
 Each motion is bounded: by its distance or angle here, and by the edge's time for it.
@@ -82,6 +83,7 @@ class RecoveryMotion:
         self.running: str | None = None
         self._target: tuple[float, float] | float | None = None  # back-off point or heading
         self._start: Pose | None = None
+        self._turn_sign = 0.0  # 0: the shorter way; +1 / -1 once the other way was taken
         self._points: np.ndarray | None = None  # latest scan, robot frame at `_scan_pose`
         self._scan_pose: Pose | None = None
 
@@ -97,20 +99,22 @@ class RecoveryMotion:
         """The recovery is over (the edge plans again): the next one starts afresh."""
         self.running = None
 
-    def command(self, name: str, pose: Pose) -> tuple[float, float]:
-        """(v, w) for this tick of recovery `name` (started on its first call)."""
+    def command(self, name: str, pose: Pose, refused: bool = False) -> tuple[float, float]:
+        """(v, w) for this tick of recovery `name` (started on its first call); `refused`:
+        the shield refused the previous tick's command."""
         if name != self.running:
             self._begin(name, pose)
         if name == "back_off":
             return self._back_off(pose)
         if name == "turn_to_free":
-            return self._turn(pose)
+            return self._turn(pose, refused)
         return 0.0, 0.0  # wait, or a recovery this robot does not run: stand still
 
     # --- the motions -----------------------------------------------------------------------
 
     def _begin(self, name: str, pose: Pose) -> None:
         self.running, self._start = name, pose
+        self._turn_sign = 0.0
         x, y, yaw = pose
         p = self.params
         if name == "back_off":
@@ -138,12 +142,14 @@ class RecoveryMotion:
         w = max(-self.limits.w_max, min(self.limits.w_max, v * curvature))
         return v, w
 
-    def _turn(self, pose: Pose) -> tuple[float, float]:
+    def _turn(self, pose: Pose, refused: bool) -> tuple[float, float]:
         remaining = math.remainder(self._target - pose[2], 2.0 * math.pi)
         if abs(remaining) < ALIGNED_RAD:
             return 0.0, 0.0
-        rate = min(self.params.turn_speed, self.limits.w_max)
-        return 0.0, math.copysign(rate, remaining)
+        if self._turn_sign == 0.0 and refused:  # the shorter way is blocked: once, the other
+            self._turn_sign = -math.copysign(1.0, remaining)
+        sign = self._turn_sign or math.copysign(1.0, remaining)
+        return 0.0, sign * min(self.params.turn_speed, self.limits.w_max)
 
     def freest_direction(self, pose: Pose) -> float:
         """Angle from the heading (rad, in (-pi, pi]) of the sector with the farthest nearest

@@ -255,7 +255,8 @@ class ClosedLoop:
         pose = (self.robot.x, self.robot.y, self.robot.yaw)
         if planner.startswith(RECOVERY_PLANNER_PREFIX):
             self.motion.set_scan(scan, pose)
-            return self.motion.command(planner.removeprefix(RECOVERY_PLANNER_PREFIX), pose)
+            name = planner.removeprefix(RECOVERY_PLANNER_PREFIX)
+            return self.motion.command(name, pose, self._verdict == "shield_stop")
         self.motion.stop()
         self.motion.record(pose)
         return v, w

@@ -78,19 +78,35 @@ def test_back_off_without_a_path_goes_straight_back():
     assert commands[-1] == (0.0, 0.0)
 
 
-def test_turn_to_free_turns_towards_the_sector_with_the_farthest_return():
+def free_only_to_the_right(motion: RecoveryMotion, pose) -> None:
+    """Give `motion` a scan boxed in at 0.4 m but for a gap on the robot's right."""
     params = LidarParams()
     angles = params.angle_min + params.angle_increment * np.arange(params.beams)
-    ranges = np.full(params.beams, 0.4, np.float32)  # boxed in at 0.4 m ...
-    ranges[np.abs(angles + math.pi / 2) < math.radians(14)] = np.inf  # ... but for the right
+    ranges = np.full(params.beams, 0.4, np.float32)
+    ranges[np.abs(angles + math.pi / 2) < math.radians(14)] = np.inf
+    motion.set_scan(params.geometry.to_laserscan("r1", 0, 0.0, ranges), pose)
+
+
+def test_turn_to_free_turns_towards_the_sector_with_the_farthest_return():
     motion = RecoveryMotion()
     pose = (0.0, 0.0, 0.3)
-    motion.set_scan(params.geometry.to_laserscan("r1", 0, 0.0, ranges), pose)
+    free_only_to_the_right(motion, pose)
     assert motion.freest_direction(pose) == pytest.approx(-math.pi / 2)
     poses, commands = drive(motion, "turn_to_free", pose, 4.0)
     assert all(v == 0.0 and w <= 0.0 for v, w in commands)  # in place, to the right
     assert poses[-1][2] == pytest.approx(0.3 - math.pi / 2, abs=0.1)
     assert commands[-1] == (0.0, 0.0)
+
+
+def test_turn_to_free_turns_the_other_way_round_once_the_shield_refuses_the_shorter():
+    motion = RecoveryMotion()
+    pose = (0.0, 0.0, 0.0)
+    free_only_to_the_right(motion, pose)
+    assert motion.command("turn_to_free", pose)[1] < 0.0
+    assert motion.command("turn_to_free", pose, refused=True)[1] > 0.0  # the long way
+    assert motion.command("turn_to_free", pose, refused=True)[1] > 0.0  # and it keeps to it
+    poses, _ = drive(motion, "turn_to_free", pose, 10.0)
+    assert poses[-1][2] == pytest.approx(3 * math.pi / 2, abs=0.1)  # 270 degrees left
 
 
 def test_wait_stands_still():

@@ -44,7 +44,7 @@ class _Robot:
             v, w = 0.0, 0.0
         elif waypoint.recovery in ROBOT_RECOVERIES:
             self.motion.set_scan(scan, pose)
-            v, w = self.motion.command(waypoint.recovery, pose)
+            v, w = self.motion.command(waypoint.recovery, pose, self.verdict == "shield_stop")
         else:
             self.motion.stop()
             self.motion.record(pose)
