@@ -142,6 +142,7 @@ def _cores(text: str) -> list[int]:
 def run(args) -> dict[str, Any]:
     from sacplanner.benchmarks.fleet_load import EncodedTicks
     from sacplanner.benchmarks.latency_bench import _echo_floor
+    from sacplanner.benchmarks.links import Link
     from sim.recording import load_or_record
 
     available = sorted(os.sched_getaffinity(0))
@@ -158,7 +159,7 @@ def run(args) -> dict[str, Any]:
     )
     ticks = [EncodedTicks.of(recording) for recording in recordings]
     _progress(f"{sum(len(t) for t in ticks)} ticks of {len(ticks)} runs; Zenoh echo floor")
-    floor = _echo_floor(args.floor_samples)["floor_p50_ms"]
+    floor = _echo_floor(args.floor_samples, Link("tcp"))["floor_p50_ms"]
     if generator_cores:
         pin_process(generator_cores)
     else:
