@@ -30,7 +30,15 @@ from typing import TYPE_CHECKING
 import zenoh
 
 from common.keys import Topic
-from common.messages import Goal, GoalCancel, LaserScan, Odometry, Refusal, VelocityCommand
+from common.messages import (
+    Goal,
+    GoalCancel,
+    GoalResult,
+    LaserScan,
+    Odometry,
+    Refusal,
+    VelocityCommand,
+)
 from common.metrics import BATCH_SIZE
 from services.admission import Admission
 from services.base import COMMAND_QOS, STAGE_QOS, SeqPairs, ZenohService
@@ -84,6 +92,7 @@ class PipelineWorker(ZenohService):
         self._ticks = self.new_slot()  # robot_id -> (Odometry, LaserScan) of one seq
         self._goals: dict[str, Goal] = {}
         self._served: set[str] = set()  # robots whose pipeline state this worker holds
+        self._results_due: dict[str, GoalResult] = {}  # sent after the tick's command
         self.goals = GoalSupervisor(
             settings.goals,
             clear_obstacles=costmap.forget,
@@ -190,6 +199,7 @@ class PipelineWorker(ZenohService):
         self.waypoint_stage.forget(robot_id)
         self.inference_stage.forget_history(robot_id)
         self.goals.forget(robot_id)
+        self._results_due.pop(robot_id, None)
         self._pairs.forget(robot_id)
         self._served.discard(robot_id)
 
@@ -265,10 +275,13 @@ class PipelineWorker(ZenohService):
             planner,
         )
         if result is not None:
-            self.publish(robot_id, Topic.GOAL_RESULT, result, COMMAND_QOS)
+            self._results_due[robot_id] = result
         # The plan stays in memory here; an operator's view (sacplanner dashboard) gets it.
         self.publish_if_watched(robot_id, Topic.WAYPOINT, waypoint, STAGE_QOS)
         pairs.append((costmap, waypoint))
 
     def _send(self, command: VelocityCommand) -> None:
         self.publish(command.robot_id, Topic.CMD_VEL, command, COMMAND_QOS)
+        result = self._results_due.pop(command.robot_id, None)
+        if result is not None:  # the command first: the verdict is not on its path
+            self.publish(command.robot_id, Topic.GOAL_RESULT, result, COMMAND_QOS)
