@@ -173,16 +173,40 @@ class Lifecycle:
         assert self._change.wait_for_service(timeout_sec=5.0)
         assert self._get.wait_for_service(timeout_sec=5.0)
 
-    def _call(self, client, request):
+    # A service's first answers can be lost while DDS still matches the reply's path (the
+    # request path, which wait_for_service checks, matched first): ask again after a while.
+    ANSWER_S = 2.0
+
+    def _ask(self, client, request):
+        """The answer, or None if none came within ANSWER_S (the request is withdrawn)."""
         future = client.call_async(request)
-        assert wait_until(future.done, deadline()), "no answer"
-        return future.result()
+        if wait_until(future.done, time.monotonic() + self.ANSWER_S):
+            return future.result()
+        client.remove_pending_request(future)
+        return None
 
     def change(self, transition: int) -> bool:
-        return self._call(self._change, ChangeState.Request(transition=Transition(id=transition)))
+        """Ask for `transition`; True once it happened (its answer said so, or, the answer
+        lost, the node's state moved: a transition is not asked twice)."""
+        before = self.state()
+        end = deadline()
+        while time.monotonic() < end:
+            answer = self._ask(
+                self._change, ChangeState.Request(transition=Transition(id=transition))
+            )
+            if answer is not None:
+                return answer.success
+            if self.state() != before:
+                return True
+        raise AssertionError(f"no answer to transition {transition}")
 
     def state(self) -> int:
-        return self._call(self._get, GetState.Request()).current_state.id
+        end = deadline()
+        while time.monotonic() < end:
+            answer = self._ask(self._get, GetState.Request())
+            if answer is not None:
+                return answer.current_state.id
+        raise AssertionError("no answer to get_state")
 
 
 def test_lifecycle_inactive_publishes_nothing_active_drives_deactivating_stops():
@@ -193,7 +217,7 @@ def test_lifecycle_inactive_publishes_nothing_active_drives_deactivating_stops()
         assert rig.ros.twists_between(0.0, time.monotonic()) == []
         assert rig.agent.metrics.scans_sent == 0
 
-        assert manager.change(Transition.TRANSITION_CONFIGURE).success
+        assert manager.change(Transition.TRANSITION_CONFIGURE)
         assert manager.state() == State.PRIMARY_STATE_INACTIVE
         rig.ros.send_goal(*GOAL)
         time.sleep(1.0)
@@ -201,12 +225,12 @@ def test_lifecycle_inactive_publishes_nothing_active_drives_deactivating_stops()
         assert rig.agent.metrics.scans_sent == 0 and rig.body.velocity == (0.0, 0.0)
         assert rig.driver.goal() is None, "inactive: a goal is not taken"
 
-        assert manager.change(Transition.TRANSITION_ACTIVATE).success
+        assert manager.change(Transition.TRANSITION_ACTIVATE)
         assert manager.state() == State.PRIMARY_STATE_ACTIVE
         rig.ros.send_goal(*GOAL)
         assert wait_until(lambda: rig.body.velocity[0] > 0.2, deadline(10.0)), "never drove"
 
-        assert manager.change(Transition.TRANSITION_DEACTIVATE).success
+        assert manager.change(Transition.TRANSITION_DEACTIVATE)
         t_off = time.monotonic()
         time.sleep(1.0)
         last = rig.ros.twists_between(0.0, time.monotonic())[-1]
@@ -218,5 +242,5 @@ def test_lifecycle_inactive_publishes_nothing_active_drives_deactivating_stops()
         time.sleep(0.5)
         assert rig.agent.metrics.scans_sent == sent, "inactive, yet scans forwarded"
 
-        assert manager.change(Transition.TRANSITION_CLEANUP).success
+        assert manager.change(Transition.TRANSITION_CLEANUP)
         assert manager.state() == State.PRIMARY_STATE_UNCONFIGURED
