@@ -57,13 +57,19 @@ class Navigator:
         goal.pose.header.stamp = self.node.get_clock().now().to_msg()
         goal.pose.pose.position.x, goal.pose.pose.position.y = x, y
         goal.pose.pose.orientation = convert.quaternion_of(0.0)
-        future = self.client.send_goal_async(
-            goal, feedback_callback=lambda msg: self.feedback.append(msg.feedback)
-        )
-        assert wait_until(future.done, deadline()), "goal not answered"
-        handle = future.result()
-        assert handle.accepted
-        return handle
+        # A first answer can be lost while DDS still matches the reply path (the request
+        # path, which wait_for_server checks, matched first): send again after a while
+        # (a goal the server did take is then replaced by the new one, as a client's is).
+        end = deadline()
+        while time.monotonic() < end:
+            future = self.client.send_goal_async(
+                goal, feedback_callback=lambda msg: self.feedback.append(msg.feedback)
+            )
+            if wait_until(future.done, time.monotonic() + 2.0):
+                handle = future.result()
+                assert handle.accepted
+                return handle
+        raise AssertionError("goal not answered")
 
     @staticmethod
     def result(handle, timeout: float):
