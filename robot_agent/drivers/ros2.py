@@ -46,7 +46,7 @@ try:
     import rclpy
     from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
     from rclpy.context import Context
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
     from rclpy.parameter import Parameter
     from rclpy.signals import SignalHandlerOptions
@@ -82,7 +82,6 @@ ROS_ARGS_ENV = "SACP_ROS_ARGS"
 # must not halve the rate, a 10 Hz one is halved.
 RATE_TOLERANCE = 0.9
 WARNING_INTERVAL_S = 5.0  # a condition that lasts logs once per interval
-SPIN_THREADS = 3  # sensors, the action's goal loop, lifecycle services and timers
 
 
 @dataclass(frozen=True)
@@ -196,7 +195,9 @@ class Ros2Driver(Driver):
                     rclpy.try_shutdown(context=self._context)
                     step = transition.__name__.removeprefix("trigger_")
                     raise RuntimeError(f"{node_name}: {step} failed: {self.failure}")
-        self._executor = MultiThreadedExecutor(num_threads=SPIN_THREADS, context=self._context)
+        # One thread: rclpy's multi-threaded executor took the shim's p99 from 2.5 to 47 ms
+        # (bench ros2_latency); the action's goal loop is a coroutine that yields instead.
+        self._executor = SingleThreadedExecutor(context=self._context)
         self._executor.add_node(self.node)
         self._spinner = threading.Thread(target=self._spin, name=f"{node_name}-spin", daemon=True)
         self._spinner.start()

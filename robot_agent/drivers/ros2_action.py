@@ -24,6 +24,7 @@ from geometry_msgs.msg import PoseStamped
 from nav2_msgs.action import NavigateToPose
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.task import Future
 
 from robot_agent.drivers import ros2_convert as convert
 from robot_agent.drivers.base import GoalPose
@@ -65,7 +66,7 @@ class NavigateToPoseServer:
         ready = d.active and d.agent is not None and not d.closed
         return GoalResponse.ACCEPT if ready else GoalResponse.REJECT
 
-    def _execute(self, handle) -> Result:
+    async def _execute(self, handle) -> Result:
         d = self._driver
         started = time.monotonic()
         try:
@@ -106,7 +107,19 @@ class NavigateToPoseServer:
                     why = reason or outcome
                     return Result(error_code=Result.UNKNOWN, error_msg=f"edge: {why}")
             handle.publish_feedback(self._feedback(goal, started, fields.get("recoveries", 0)))
-            time.sleep(FEEDBACK_PERIOD_S)
+            await self._pause(FEEDBACK_PERIOD_S)
+
+    async def _pause(self, seconds: float) -> None:
+        """Let the node's one executor thread serve its sensors for `seconds` (a one-shot
+        timer completes a future this coroutine awaits)."""
+        done = Future()
+        timer = self._driver.node.create_timer(
+            seconds, lambda: None if done.done() else done.set_result(True)
+        )
+        try:
+            await done
+        finally:
+            self._driver.node.destroy_timer(timer)
 
     def _feedback(self, goal: GoalPose, started: float, recoveries: int):
         d = self._driver
