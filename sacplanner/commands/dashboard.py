@@ -13,9 +13,9 @@ import sys
 import threading
 from pathlib import Path
 
-from common.config import AgentZenohSettings
 from common.grid import MapFormatError, load_map
 from common.transport import open_session_retrying
+from sacplanner.edge_options import add_connect_option, client_settings
 
 
 def register(sub) -> None:
@@ -29,12 +29,7 @@ def register(sub) -> None:
         action="store_true",
         help="a click on the map sends the selected robot a goal (off: the page has no login)",
     )
-    p.add_argument(
-        "--connect",
-        action="append",
-        metavar="EP",
-        help="edge or router endpoint (repeatable; default tcp/127.0.0.1:7447)",
-    )
+    add_connect_option(p)
     p.add_argument("--timeout", type=float, default=30.0, help="seconds to reach the edge")
     p.set_defaults(func=run)
 
@@ -57,7 +52,7 @@ def run(args, stop: threading.Event | None = None) -> int:
     except (ValueError, FileNotFoundError, MapFormatError) as err:
         print(f"sacplanner dashboard: {err}", file=sys.stderr)
         return 2
-    settings = AgentZenohSettings(connect=args.connect) if args.connect else AgentZenohSettings()
+    settings = client_settings(args)
     stop = stop or threading.Event()
     try:
         with (

@@ -23,10 +23,10 @@ import zenoh
 
 from common import keys
 from common.codec import MessageError, decode, encode
-from common.config import AgentZenohSettings
 from common.keys import Topic
 from common.messages import Goal, GoalCancel, GoalResult, Status
 from common.transport import open_session_retrying, wait_until
+from sacplanner.edge_options import add_connect_option, client_settings
 
 
 def register(sub) -> None:
@@ -44,12 +44,7 @@ def register(sub) -> None:
         metavar="S",
         help="wait up to S seconds for the goal's outcome and print it (exit 0 if reached)",
     )
-    p.add_argument(
-        "--connect",
-        action="append",
-        metavar="EP",
-        help="edge or router endpoint (repeatable; default tcp/127.0.0.1:7447)",
-    )
+    add_connect_option(p)
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to reach the edge")
     p.set_defaults(func=run)
 
@@ -124,7 +119,7 @@ def describe(result: GoalResult) -> str:
 
 
 def run(args) -> int:
-    settings = AgentZenohSettings(connect=args.connect) if args.connect else AgentZenohSettings()
+    settings = client_settings(args)
     try:
         if args.cancel:
             work = _cancel_work(args)

@@ -23,8 +23,8 @@ from typing import Any
 import zenoh
 
 from common import keys
-from common.config import AgentZenohSettings
 from common.transport import open_session_retrying
+from sacplanner.edge_options import add_connect_option, client_settings
 from services.base import host_chunk
 from services.edge import SERVICE_NAMES
 from services.sharding import WORKER_SERVICE
@@ -41,12 +41,7 @@ def register(sub) -> None:
         help="service to ask (repeatable); default: the edge's pipeline (workers, or else "
         "the three services)",
     )
-    p.add_argument(
-        "--connect",
-        action="append",
-        metavar="EP",
-        help="edge or router endpoint (repeatable; default tcp/127.0.0.1:7447)",
-    )
+    add_connect_option(p)
     p.add_argument(
         "--config",
         metavar="FILE",
@@ -138,8 +133,7 @@ def run(args) -> int:
     except ValueError as err:
         print(f"sacplanner health: {err}", file=sys.stderr)
         return 2
-    given = {"connect": args.connect, "config_file": args.config}
-    settings = AgentZenohSettings(**{k: v for k, v in given.items() if v})
+    settings = client_settings(args, args.config)
     started = time.monotonic()
     try:
         with open_session_retrying(settings, timeout_s=args.timeout) as session:

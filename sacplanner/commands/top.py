@@ -22,8 +22,8 @@ from rich import box
 from rich.console import Console, Group
 from rich.table import Table
 
-from common.config import AgentZenohSettings
 from common.transport import open_session_retrying
+from sacplanner.edge_options import add_connect_option, client_settings
 from sacplanner.fleet_view import FleetView, RobotView
 
 REFRESH_S = 0.5
@@ -48,12 +48,7 @@ SORT_KEYS: dict[str, Callable[[RobotView], Any]] = {
 
 def register(sub) -> None:
     p = sub.add_parser("top", help="live terminal view of the fleet and the edge (from Zenoh)")
-    p.add_argument(
-        "--connect",
-        action="append",
-        metavar="EP",
-        help="edge or router endpoint (repeatable; default tcp/127.0.0.1:7447)",
-    )
+    add_connect_option(p)
     p.add_argument("--sort", choices=list(SORT_KEYS), default="robot", help="robots sorted by")
     p.add_argument("--reverse", action="store_true", help="sort the other way")
     p.add_argument("--once", action="store_true", help="print one view after --wait s and exit")
@@ -153,7 +148,7 @@ def render(view: FleetView, sort: str = "robot", reverse: bool = False) -> Group
 
 
 def run(args) -> int:
-    settings = AgentZenohSettings(connect=args.connect) if args.connect else AgentZenohSettings()
+    settings = client_settings(args)
     console = Console()
     try:
         with (
