@@ -141,7 +141,7 @@ def _cores(text: str) -> list[int]:
 
 def run(args) -> dict[str, Any]:
     from sacplanner.benchmarks.fleet_load import EncodedTicks
-    from sacplanner.benchmarks.latency_bench import _echo_floor
+    from sacplanner.benchmarks.latency_bench import echo_floor
     from sacplanner.benchmarks.links import Link
     from sim.recording import load_or_record
 
@@ -159,7 +159,7 @@ def run(args) -> dict[str, Any]:
     )
     ticks = [EncodedTicks.of(recording) for recording in recordings]
     _progress(f"{sum(len(t) for t in ticks)} ticks of {len(ticks)} runs; Zenoh echo floor")
-    floor = _echo_floor(args.floor_samples, Link("tcp"))["floor_p50_ms"]
+    floor = echo_floor(args.floor_samples, Link("tcp"))["floor_p50_ms"]
     if generator_cores:
         pin_process(generator_cores)
     else:

@@ -133,7 +133,7 @@ def _measure(size: int, args, link: Link, key: str) -> dict[str, Any]:
     """One fleet size over one link protocol: its figures under `key`_."""
     label = f"{size} robot(s) over {link.protocol}"
     _progress(f"{label}: Zenoh echo floor")
-    floor = _echo_floor(args.floor_samples, link)
+    floor = echo_floor(args.floor_samples, link)
     fleet = _run_fleet(size, args, link)
     figures = {f"{key}_{name}": value for name, value in (fleet | floor).items()}
     rtt, echo = fleet.get("rtt_p50_ms"), floor["floor_p50_ms"]
@@ -178,8 +178,8 @@ def _run_fleet(size: int, args, link: Link) -> dict[str, Any]:
             stack.enter_context(world)
         robots = {rid: robot for world in worlds for rid, robot in world.robots.items()}
         agents = [RobotAgent(rid, robot, settings) for rid, robot in robots.items()]
-        stack.callback(_in_parallel, RobotAgent.stop, agents)  # stopping an unstarted one is ok
-        _in_parallel(RobotAgent.start, agents)
+        stack.callback(in_parallel, RobotAgent.stop, agents)  # stopping an unstarted one is ok
+        in_parallel(RobotAgent.start, agents)
         _progress(f"{size} robot(s): {len(agents)} agents up, warming up {args.warmup} s")
         time.sleep(args.warmup)
         window = MeasureWindow(agents, edge.pid)
@@ -188,7 +188,7 @@ def _run_fleet(size: int, args, link: Link) -> dict[str, Any]:
         traces.recording = False
         used = window.close()
         health = _edge_counters(observer)
-        _in_parallel(RobotAgent.stop, agents)  # their deques are read once they are still
+        in_parallel(RobotAgent.stop, agents)  # their deques are read once they are still
         figures = window.agent_figures(settings.max_command_age)
         figures |= _timeouts(robots.values(), window.started_at)
         figures |= traces.figures()
@@ -210,7 +210,9 @@ def _fleet_worlds(size: int, args) -> list:
     ]
 
 
-def _in_parallel(method, agents: list) -> None:
+def in_parallel(method, agents: list) -> None:
+    """`method(agent)` for every agent at once (starting or stopping a fleet); shared by
+    the benches that drive real agents."""
     with ThreadPoolExecutor(STARTERS) as pool:
         for future in [pool.submit(method, agent) for agent in agents]:
             future.result()
@@ -395,7 +397,7 @@ def _config_file(path: str | None) -> dict[str, str]:
     return {"config_file": path} if path else {}
 
 
-def _echo_floor(samples: int, link: Link) -> dict[str, Any]:
+def echo_floor(samples: int, link: Link) -> dict[str, Any]:
     """Round trip of a scan-sized payload between two Zenoh sessions over loopback on the
     link's protocol, with the commands' QoS: what no edge on this machine can beat."""
     import zenoh

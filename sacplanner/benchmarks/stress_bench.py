@@ -335,7 +335,7 @@ def drive_cell(endpoint: str, cell: Cell, guard: bool, args) -> tuple[list[dict[
     from common.config import AgentZenohSettings
     from robot_agent.agent import AgentSettings, RobotAgent
     from robot_agent.latency_guard import LatencyGuardSettings
-    from sacplanner.benchmarks.latency_bench import _in_parallel
+    from sacplanner.benchmarks.latency_bench import in_parallel
     from sacplanner.link.proxy import ImpairedLink, parse_address
     from sim.driver import SimWorld
 
@@ -356,11 +356,11 @@ def drive_cell(endpoint: str, cell: Cell, guard: bool, args) -> tuple[list[dict[
             worlds[scenario] = stack.enter_context(world)
         robots = {rid: robot for w in worlds.values() for rid, robot in w.robots.items()}
         agents = {rid: RobotAgent(rid, robot, settings) for rid, robot in robots.items()}
-        stack.callback(_in_parallel, RobotAgent.stop, list(agents.values()))
+        stack.callback(in_parallel, RobotAgent.stop, list(agents.values()))
         started = time.monotonic()
-        _in_parallel(RobotAgent.start, list(agents.values()))
+        in_parallel(RobotAgent.start, list(agents.values()))
         ended = _wait_for_the_fleet(robots, settings.goal_tolerance, started, args)
-        _in_parallel(RobotAgent.stop, list(agents.values()))
+        in_parallel(RobotAgent.stop, list(agents.values()))
         wall = time.monotonic() - started
         figures = []
         for world in worlds.values():
