@@ -56,7 +56,7 @@ from common.transport import is_connected, open_session_retrying
 from robot_agent.drivers.base import Driver, GoalPose, SensorFrame
 from robot_agent.latency_guard import LatencyGuard, LatencyGuardSettings
 from robot_agent.recovery import RecoveryMotion, RecoveryMotionParams
-from robot_agent.shield import SafetyShield, planner_verdict
+from robot_agent.shield import SafetyShield, planner_verdict, scan_points
 from robot_agent.telemetry import GoalTally, RecentRoundTrips, agent_readings
 from robot_agent.watchdog import DEFAULT_COMMAND_TIMEOUT, DEFAULT_MAX_COMMAND_AGE, LatencyWatchdog
 
@@ -383,9 +383,12 @@ class RobotAgent:
             self._sent[seq] = frame.stamp
             if len(self._sent) > SENT_SCANS_KEPT:
                 self._sent.popitem(last=False)
+            # The scan as points once, for the shield and the recovery motions (both read it).
+            points, pose = scan_points(scan_msg), (odom.x, odom.y, odom.yaw)
+            points.flags.writeable = False
             if self.shield is not None:
-                self.shield.set_scan(scan_msg, (odom.x, odom.y, odom.yaw))
-            self.recovery.set_scan(scan_msg, (odom.x, odom.y, odom.yaw))
+                self.shield.set_points(points, pose)
+            self.recovery.set_points(points, pose)
             self.metrics.scans_sent += 1
         self._odom_pub.put(encode(odom_msg))
         self._scan_pub.put(encode(scan_msg))

@@ -88,7 +88,11 @@ class RecoveryMotion:
         self._scan_pose: Pose | None = None
 
     def set_scan(self, scan: LaserScan, pose: Pose) -> None:
-        self._points = scan_points(scan)
+        self.set_points(scan_points(scan), pose)
+
+    def set_points(self, points: np.ndarray, pose: Pose) -> None:
+        """`set_scan` with the scan already turned into points (`scan_points`; only read)."""
+        self._points = points
         self._scan_pose = pose
 
     def record(self, pose: Pose) -> None:

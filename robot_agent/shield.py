@@ -123,7 +123,11 @@ class SafetyShield:
 
     def set_scan(self, scan: LaserScan, pose: Pose | None = None) -> None:
         """Use `scan` from now on; `pose` (odometry at the scan) enables motion compensation."""
-        self._points = scan_points(scan)
+        self.set_points(scan_points(scan), pose)
+
+    def set_points(self, points: np.ndarray, pose: Pose | None = None) -> None:
+        """`set_scan` with the scan already turned into points (`scan_points`; only read)."""
+        self._points = points
         self._scan_pose = pose
 
     def filter(
