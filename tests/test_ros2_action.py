@@ -48,7 +48,10 @@ class Navigator:
         self.node = node
         self.client = ActionClient(node, NavigateToPose, "navigate_to_pose")
         self.feedback: list[NavigateToPose.Feedback] = []
+
+    def wait_for_server(self) -> Navigator:
         assert self.client.wait_for_server(timeout_sec=5.0), "no navigate_to_pose server"
+        return self
 
     def send(self, x: float, y: float, frame: str = "odom"):
         goal = NavigateToPose.Goal()
@@ -80,8 +83,10 @@ class Navigator:
 
 @contextmanager
 def navigation() -> Iterator[tuple[Rig, Navigator]]:
-    with shim_rig() as rig, spinning_node("test_navigator") as node:
-        yield rig, Navigator(node)
+    # The client is made before its node spins (see spinning_node's before_spin).
+    made: list[Navigator] = []
+    with shim_rig() as rig, spinning_node("test_navigator", lambda n: made.append(Navigator(n))):
+        yield rig, made[0].wait_for_server()
 
 
 @contextmanager

@@ -4,7 +4,7 @@ and the ROS 2 latency benchmark play the robot's side with."""
 from __future__ import annotations
 
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
 import rclpy
@@ -14,11 +14,16 @@ from rclpy.node import Node
 
 
 @contextmanager
-def spinning_node(name: str) -> Iterator[Node]:
-    """A node spun on a thread until the block ends; its context is shut down after."""
+def spinning_node(name: str, before_spin: Callable[[Node], object] | None = None) -> Iterator[Node]:
+    """A node spun on a thread until the block ends; its context is shut down after.
+
+    `before_spin(node)` runs before the thread spins: rclpy's ActionClient registers with its
+    node before it is complete, and a node already spinning can fail on it."""
     context = Context()
     rclpy.init(args=[name], context=context)
     node = Node(name, context=context)
+    if before_spin is not None:
+        before_spin(node)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     spinner = threading.Thread(target=executor.spin, daemon=True)
