@@ -84,6 +84,24 @@ class GoalParams(BaseModel):
         1.0, gt=0, description="GoalResult re-sent this often while nothing changes, s."
     )
 
+    def recoveries_for(self, planner: str, has_sp: bool = True) -> list[str]:
+        """The recoveries a stuck robot on `planner` gets, in order, before it is aborted."""
+        rp = self.recovery
+        names = [n for n in rp.order if n != "sp_handoff" or (planner == "sac" and has_sp)]
+        return names[: rp.max_recoveries]
+
+    def abort_bound_s(self, planner: str = "sac", has_sp: bool = True) -> float:
+        """Worst-case robot time from a goal's last progress to its abort, s: the progress
+        window, then for each recovery its own time and the retry window that judges it.
+        The supervisor schedules every phase from the previous one's deadline, so a robot
+        that never moves is aborted at the first tick at or after this bound (refused
+        commands only make it sooner). 47.5 s for SAC with the defaults, 37.5 s for DWA/SP."""
+        p = self.progress
+        return p.progress_timeout_s + sum(
+            self.recovery.duration(n) + p.retry_timeout_s
+            for n in self.recoveries_for(planner, has_sp)
+        )
+
 
 @dataclass
 class _Followed:
@@ -226,16 +244,20 @@ class GoalSupervisor:
             log.info("robot %s: recovery %s ended", robot_id, followed.recovery)
             followed.recovery = None
             followed.changed = True
-            followed.checker.reset(*position, t, after_recovery=True)
+            # The retry window runs from the recovery's scheduled end, not from the tick that
+            # noticed it, so tick rounding never adds up over the recoveries (abort_bound_s).
+            followed.checker.reset(*position, followed.recovery_until, after_recovery=True)
             followed.progressed_at_recovery = followed.checker.progressed
         stuck = followed.checker.update(*position, t, shield)
         if followed.checker.progressed > followed.progressed_at_recovery:
             followed.next_index = 0  # it moved on since: the recoveries start over
         if stuck:
             self.counters["stuck"] += 1
-            self._recover(robot_id, followed, t, waypoint.plan_ok, plan_status, planner)
+            # Stuck since the window ran out, or now when refusals declared it sooner.
+            since = min(t, followed.checker.deadline)
+            self._recover(robot_id, followed, since, waypoint.plan_ok, plan_status, planner)
 
-    def _recover(self, robot_id, followed: _Followed, t, plan_ok, plan_status, planner) -> None:
+    def _recover(self, robot_id, followed: _Followed, since, plan_ok, plan_status, planner) -> None:
         rp = self.params.recovery
         name = self._next_recovery(followed, planner)
         if name is None or followed.recoveries >= rp.max_recoveries:
@@ -245,7 +267,7 @@ class GoalSupervisor:
             self._end(robot_id, followed, "aborted", reason)
             return
         followed.recovery = name
-        followed.recovery_until = t + rp.duration(name)
+        followed.recovery_until = since + rp.duration(name)
         followed.recoveries += 1
         followed.history.append(name)
         followed.changed = True

@@ -35,9 +35,10 @@ class ProgressParams(BaseModel):
     retry_timeout_s: float = Field(
         5.0,
         gt=0,
-        description="Time allowed after a recovery, s: enough for a planner to turn (2 s) and "
-        "cover min_progress_m at 0.25 m/s, shorter than a fresh window so a robot that no "
-        "recovery frees is aborted sooner.",
+        description="Time the planner is given after each recovery to show it helped, s (Nav2 "
+        "re-checks progress after each recovery too, with its full window): enough to turn "
+        "(2 s) and cover min_progress_m at 0.25 m/s, shorter than a fresh window so a robot "
+        "that no recovery frees is aborted sooner (GoalParams.abort_bound_s counts it).",
     )
     max_refused_ticks: int = Field(
         10,
@@ -82,6 +83,11 @@ class ProgressChecker:
             self.progressed += 1
             return False
         return t - t0 >= self._timeout_s or self.refused_ticks >= self.params.max_refused_ticks
+
+    @property
+    def deadline(self) -> float | None:
+        """Robot time the current window runs out at (None before the first tick)."""
+        return None if self._anchor is None else self._anchor[2] + self._timeout_s
 
     @property
     def window_start(self) -> float | None:

@@ -111,6 +111,50 @@ def test_a_robot_that_never_moves_gets_every_recovery_in_order_then_is_aborted_w
     assert first * TICK == pytest.approx(ProgressParams().progress_timeout_s)
 
 
+def first_abort(supervisor, planner: str, shield: str = "clear", ticks: int = 2000):
+    """Robot time of the tick a goal that never moves is aborted at, and its GoalResult."""
+    for seq in range(ticks):
+        wp, result = supervisor.review(waypoint(seq), (0.0, 0.0), shield, "ok", planner)
+        if wp.goal_outcome == "aborted":
+            return seq * TICK, result
+    raise AssertionError("never aborted")
+
+
+@pytest.mark.parametrize(
+    "params",
+    [
+        GoalParams(),
+        # Times that are no multiple of the tick: the rounding must not add up.
+        GoalParams(
+            progress=ProgressParams(progress_timeout_s=3.3, retry_timeout_s=1.1),
+            recovery=RecoveryParams(back_off_s=0.7, turn_to_free_s=0.9, wait_s=0.3),
+        ),
+        GoalParams(recovery=RecoveryParams(max_recoveries=2)),
+    ],
+    ids=["defaults", "off_tick_times", "two_recoveries"],
+)
+@pytest.mark.parametrize("planner", ["sac", "dwa"])
+def test_a_robot_that_never_moves_is_aborted_within_the_computed_bound_with_its_reason(
+    params, planner
+):
+    bound = params.abort_bound_s(planner)
+    t, result = first_abort(GoalSupervisor(params), planner)
+    assert bound - 1e-9 <= t < bound + TICK - 1e-9  # the first tick at or after the bound
+    expected = len(params.recoveries_for(planner))
+    assert (result.outcome, result.reason) == ("aborted", f"stuck after {expected} recoveries")
+    assert result.recoveries == expected
+
+
+def test_the_default_bound_is_the_documented_figure_and_refusals_only_shorten_it():
+    params = GoalParams()
+    assert params.abort_bound_s("sac") == pytest.approx(47.5)
+    assert params.abort_bound_s("dwa") == pytest.approx(37.5)
+    assert params.abort_bound_s("sac", has_sp=False) == pytest.approx(37.5)
+    t, result = first_abort(GoalSupervisor(params), "sac", shield="shield_stop")
+    assert t < params.abort_bound_s("sac")
+    assert result.reason == "stuck after 5 recoveries"
+
+
 def test_sp_handoff_is_tried_only_for_the_sac_planner():
     supervisor = GoalSupervisor()
     for seq in range(600):
