@@ -14,8 +14,14 @@ decided where the freshest data is (docs/protocol.md, "Goal outcomes"):
   planned by SP for a short stretch.
 
 A goal is aborted at once when its first plan fails because the goal lies in an obstacle
-or no path leads to it; when stuck with every recovery tried since its last progress (or
-``max_recoveries`` run in all), it is aborted ``stuck after K recoveries``. An ended goal
+of the static map or outside the map. When its first plan finds no path (or the goal lies
+in an obstacle seen only now: a pedestrian standing on it), the robot holds still while
+the obstacle layer is cleared and the plan made again every ``no_plan_retry_s``,
+``no_plan_retries`` times, as Nav2 retries its planner; a goal still without a plan
+``GoalParams.no_plan_bound_s`` after its first tick is aborted ``no plan``. When stuck
+with every recovery tried since its last progress (or ``max_recoveries`` run in all), it is
+aborted ``stuck after K recoveries``, at most ``GoalParams.abort_bound_s`` after that
+progress. An ended goal
 stays ended: its ticks get a zero command, and re-sending its goal_id does not restart it.
 """
 
@@ -41,12 +47,20 @@ from services.progress import ProgressChecker, ProgressParams
 
 log = logging.getLogger(__name__)
 
-# Why a goal's first plan ends it at once (global_planner.PlanStatus -> reason).
+# Why a goal's first plan ends it at once (global_planner.PlanStatus -> reason): nothing the
+# robot or a pedestrian does can change these.
 IMMEDIATE_ABORTS = {
     "goal_blocked": "goal in an obstacle",
-    "no_path": "no plan",
     "goal_outside_map": "no plan: goal outside the map",
     "start_outside_map": "no plan: robot outside the map",
+}
+# Plan failures that an obstacle seen now may cause and its leaving may end: retried, then
+# the goal is aborted with this reason. "goal_blocked_now" is review_goal's name for a goal
+# blocked by the obstacle layer only (the static map alone leaves it free).
+GOAL_BLOCKED_NOW = "goal_blocked_now"
+RETRIED_PLAN_FAILURES = {
+    "no_path": "no plan",
+    GOAL_BLOCKED_NOW: "no plan: goal in an obstacle seen now",
 }
 EVENTS = ("stuck", "recoveries", "reached", "aborted", "cancelled")
 
@@ -83,6 +97,24 @@ class GoalParams(BaseModel):
     result_period_s: float = Field(
         1.0, gt=0, description="GoalResult re-sent this often while nothing changes, s."
     )
+    no_plan_retries: int = Field(
+        5,
+        ge=0,
+        description="Times a goal whose first plan failed (no path, or its goal in an obstacle "
+        "seen now) has the obstacle layer cleared and is planned again before it is aborted "
+        "'no plan' (0: aborted at its first tick).",
+    )
+    no_plan_retry_s: float = Field(
+        1.0,
+        gt=0,
+        description="Between those retries, s: 5 x 1 s lets a pedestrian standing in the only "
+        "passage walk on (Nav2's planner recovery clears the costmap and replans too).",
+    )
+
+    def no_plan_bound_s(self) -> float:
+        """Robot time from a goal's first tick to its 'no plan' abort while no plan is found, s
+        (5 s with the defaults); the first retry is at that first tick."""
+        return self.no_plan_retries * self.no_plan_retry_s
 
     def recoveries_for(self, planner: str, has_sp: bool = True) -> list[str]:
         """The recoveries a stuck robot on `planner` gets, in order, before it is aborted."""
@@ -117,6 +149,9 @@ class _Followed:
     next_index: int = 0  # into the recovery order; back to 0 after progress
     progressed_at_recovery: int = 0
     first_tick: bool = True
+    planned: bool = False  # a plan has been found for it
+    plan_failed_at: float | None = None  # its first tick, when that tick had no plan
+    plan_retries: int = 0
     sent_at: float = -math.inf
     changed: bool = True
     history: list[str] = field(default_factory=list)  # recoveries started, in order
@@ -140,6 +175,9 @@ class GoalSupervisor:
         self._robots: dict[str, _Followed] = {}
         self._cancelled: dict[str, int] = {}  # robot -> goal id cancelled before its first tick
         self.counters: Counter[str] = Counter()
+        # robot -> (goal id, whether that goal lies in an obstacle of the static map), asked
+        # by review_goal while a goal awaits its first plan.
+        self.map_blocked: dict[str, tuple[int, bool]] = {}
         # Cancels come on a subscriber's thread, ticks on the pipeline's; nothing is called
         # out while it is held but the stages' clear and replan, which take no lock of ours.
         self._lock = threading.Lock()
@@ -164,6 +202,15 @@ class GoalSupervisor:
         with self._lock:
             self._robots.pop(robot_id, None)
             self._cancelled.pop(robot_id, None)
+            self.map_blocked.pop(robot_id, None)
+
+    def awaits_first_plan(self, robot_id: str, goal_id: int) -> bool:
+        """Whether this goal is new or active and has never had a plan."""
+        with self._lock:
+            followed = self._robots.get(robot_id)
+            if followed is None or followed.goal_id != goal_id:
+                return True
+            return followed.outcome == "active" and not followed.planned
 
     def history(self, robot_id: str) -> list[str]:
         """The recoveries started for this robot's current goal, in order."""
@@ -238,6 +285,16 @@ class GoalSupervisor:
         if first and not waypoint.plan_ok and plan_status in IMMEDIATE_ABORTS:
             self._end(robot_id, followed, "aborted", IMMEDIATE_ABORTS[plan_status])
             return
+        if not followed.planned:
+            if waypoint.plan_ok:
+                followed.planned = True
+                if followed.plan_failed_at is not None:  # it starts now: a full window
+                    followed.checker.reset(*position, t)
+            elif plan_status in RETRIED_PLAN_FAILURES and (
+                first or followed.plan_failed_at is not None
+            ):
+                self._retry_plan(robot_id, followed, t, plan_status)
+                return
         if followed.recovery is not None:
             if t < followed.recovery_until:
                 return
@@ -284,6 +341,31 @@ class GoalSupervisor:
                 self._clear(robot_id)
             if self._replan is not None:
                 self._replan(robot_id)
+
+    def _retry_plan(self, robot_id: str, followed: _Followed, t: float, status: str) -> None:
+        """A goal still without its first plan: clear and replan on schedule, then abort."""
+        p = self.params
+        if followed.plan_failed_at is None:
+            followed.plan_failed_at = t
+        elapsed = t - followed.plan_failed_at
+        if elapsed >= p.no_plan_bound_s() - 1e-9:
+            self._end(robot_id, followed, "aborted", RETRIED_PLAN_FAILURES[status])
+            return
+        if elapsed < followed.plan_retries * p.no_plan_retry_s - 1e-9:
+            return
+        followed.plan_retries += 1
+        log.info(
+            "robot %s: goal %d has no plan (%s); clear and replan %d of %d",
+            robot_id,
+            followed.goal_id,
+            status,
+            followed.plan_retries,
+            p.no_plan_retries,
+        )
+        if self._clear is not None:
+            self._clear(robot_id)
+        if self._replan is not None:
+            self._replan(robot_id)
 
     def _next_recovery(self, followed: _Followed, planner: str) -> str | None:
         order = self.params.recovery.order
@@ -333,4 +415,23 @@ def review_goal(
     """`goals.review` of one tick, with the plan status of the robot's plan in the stage
     (a services.waypoint.stage.WaypointStage)."""
     plan = waypoint_stage.plan_of(waypoint.robot_id)
-    return goals.review(waypoint, position, shield, plan.status if plan else None, planner)
+    status = plan.status if plan else None
+    if status == "goal_blocked" and goals.awaits_first_plan(waypoint.robot_id, waypoint.goal_id):
+        robot_id, goal_id = waypoint.robot_id, waypoint.goal_id
+        known = goals.map_blocked.get(robot_id)
+        if known is None or known[0] != goal_id:  # planned once per goal: it may search the map
+            known = (goal_id, _blocked_by_the_map(waypoint_stage, waypoint, position))
+            goals.map_blocked[robot_id] = known
+        if not known[1]:
+            status = GOAL_BLOCKED_NOW
+    return goals.review(waypoint, position, shield, status, planner)
+
+
+def _blocked_by_the_map(waypoint_stage, waypoint: Waypoint, position) -> bool:
+    """Whether the goal lies in an obstacle of the static map itself (not only in one seen
+    now): planned again on the static map alone, which stops before its search when the
+    goal is blocked there. Without a static map only obstacles seen now can block it."""
+    planner = waypoint_stage.planner
+    if planner.static_map is None:
+        return False
+    return planner.plan(position, (waypoint.goal_x, waypoint.goal_y)).status == "goal_blocked"

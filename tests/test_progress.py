@@ -18,7 +18,7 @@ from services.progress import ProgressChecker, ProgressParams
 from sim.runner import ClosedLoop
 from sim.scenarios.unix_maze import Scenario
 from sim.shapes import border_walls, fill_box
-from sim.world import World
+from sim.world import MovingObstacle, World
 
 TICK = 0.2
 NO_POINTS = np.zeros((0, 2), np.float32)
@@ -175,12 +175,72 @@ def test_progress_after_a_recovery_starts_the_order_over():
     assert supervisor.snapshot()["r1"]["reason"] == "stuck after 3 recoveries"
 
 
-def test_a_goal_in_an_obstacle_or_without_a_path_is_aborted_at_its_first_tick():
-    for status, reason in (("goal_blocked", "goal in an obstacle"), ("no_path", "no plan")):
+def test_a_goal_in_an_obstacle_of_the_map_or_outside_it_is_aborted_at_its_first_tick():
+    for status, reason in (
+        ("goal_blocked", "goal in an obstacle"),
+        ("goal_outside_map", "no plan: goal outside the map"),
+    ):
         supervisor = GoalSupervisor()
         planned, results = drive(supervisor, 1, plan_ok=False, status=status)
         assert (results[0].outcome, results[0].reason) == ("aborted", reason)
         assert planned[0].goal_outcome == "aborted"
+
+
+class Replans:
+    """The supervisor's clear and replan hooks, recording the robot time of each call."""
+
+    def __init__(self):
+        self.t = 0.0
+        self.cleared: list[float] = []
+        self.replanned: list[float] = []
+
+    def supervisor(self, params: GoalParams | None = None) -> GoalSupervisor:
+        return GoalSupervisor(
+            params,
+            clear_obstacles=lambda r: self.cleared.append(self.t),
+            request_replan=lambda r: self.replanned.append(self.t),
+        )
+
+
+@pytest.mark.parametrize("status", ["no_path", "goal_blocked_now"])
+def test_a_goal_without_a_first_plan_is_replanned_on_schedule_then_aborted_no_plan(status):
+    params = GoalParams()
+    hooks = Replans()
+    supervisor = hooks.supervisor(params)
+    for seq in range(100):
+        hooks.t = seq * TICK
+        wp, result = supervisor.review(
+            waypoint(seq, plan_ok=False), (0.0, 0.0), "clear", status, "sac"
+        )
+        if wp.goal_outcome != "active":
+            break
+    bound = params.no_plan_bound_s()
+    assert bound == pytest.approx(5.0)
+    assert bound - 1e-9 <= hooks.t < bound + TICK - 1e-9
+    assert result.outcome == "aborted" and result.reason.startswith("no plan")
+    # Cleared and replanned at its first tick, then once a retry period, each retry.
+    expected = [k * params.no_plan_retry_s for k in range(params.no_plan_retries)]
+    assert hooks.cleared == pytest.approx(expected) and hooks.replanned == hooks.cleared
+    assert supervisor.history("r1") == []  # no recovery motion for a robot without a plan
+
+
+def test_a_goal_whose_plan_comes_on_a_retry_goes_on_with_a_full_progress_window():
+    hooks = Replans()
+    supervisor = hooks.supervisor()
+    _, results = drive(supervisor, 12, plan_ok=False, status="no_path")  # 2.4 s without
+    assert all(r.outcome == "active" for r in results) and len(hooks.cleared) == 3
+    planned, results = drive(supervisor, 60, start=12)  # a plan; the robot stands
+    assert all(r.outcome == "active" for r in results)
+    # Stuck a full progress window after the plan came, not after the goal's first tick.
+    first = next(k for k, wp in enumerate(planned) if wp.recovery is not None)
+    assert first * TICK == pytest.approx(ProgressParams().progress_timeout_s)
+
+
+def test_without_plan_retries_a_goal_without_a_path_is_aborted_at_once():
+    _, results = drive(
+        GoalSupervisor(GoalParams(no_plan_retries=0)), 1, plan_ok=False, status="no_path"
+    )
+    assert (results[0].outcome, results[0].reason) == ("aborted", "no plan")
 
 
 def test_a_plan_lost_later_is_not_aborted_at_once():
@@ -296,3 +356,52 @@ def test_a_goal_inside_an_obstacle_of_the_map_ends_the_run_at_once():
     ).run()
     assert result.aborted == "goal_aborted" and result.goal_reason == "goal in an obstacle"
     assert result.time == 0.0
+
+
+def through_a_gap(gap_m: float, pedestrians: list | None = None) -> Scenario:
+    """A 6 x 4 m room split by a wall at x = 3 with one gap of `gap_m` at y = 2 (none at 0);
+    the robot at x = 1, its goal at x = 5 beyond the wall."""
+    grid = empty_grid(6.0, 4.0, 0.05)
+    border_walls(grid, 0.15)
+    wall = 4.0 - gap_m
+    if wall > 0:
+        fill_box(grid, 3.0, (4.0 - gap_m) / 4 + 2.0 + gap_m / 2, 0.2, wall / 2)  # above the gap
+        fill_box(grid, 3.0, (4.0 - gap_m) / 4, 0.2, wall / 2)  # below it
+    return Scenario(
+        f"gap_{gap_m}",
+        grid,
+        lambda: World(grid.copy(), [MovingObstacle(**p) for p in pedestrians or []]),
+        start=(1.0, 2.0, 0.0),
+        goal=(5.0, 2.0, 0.0),
+        description="a wall with one gap between robot and goal",
+    )
+
+
+def test_a_pedestrian_standing_in_the_only_gap_at_the_first_tick_delays_the_goal_not_ends_it():
+    # A pedestrian stands in the gap for 1.5 s, then walks out of the way beyond the wall.
+    standing = {"x": 3.0, "y": 2.0, "radius": 0.3, "waypoints": [(3.8, 3.4)], "start_delay": 1.5}
+    scenario = through_a_gap(0.9, [standing])
+
+    def run(params):
+        loop = ClosedLoop(
+            scenario, make_planner("sp"), pose_jitter=0.0, max_time=40.0, recoveries=params
+        )
+        return loop.run()
+
+    at_once = run(GoalParams(no_plan_retries=0))  # as before the retries: no plan at its tick
+    assert at_once.aborted == "goal_aborted" and at_once.goal_reason == "no plan"
+    assert at_once.time == 0.0
+    result = run(GoalParams())
+    assert result.reached and result.aborted is None and not result.collisions
+    assert result.recoveries == []
+
+
+def test_a_map_with_no_path_to_the_goal_aborts_no_plan_within_the_bound():
+    params = GoalParams()
+    result = ClosedLoop(
+        through_a_gap(0.0), make_planner("sp"), pose_jitter=0.0, recoveries=params
+    ).run()
+    assert result.aborted == "goal_aborted" and result.goal_reason == "no plan"
+    bound = params.no_plan_bound_s()
+    assert bound - 1e-9 <= result.time < bound + TICK - 1e-9
+    assert math.dist((result.ticks[-1].x, result.ticks[-1].y), (1.0, 2.0)) < 0.05  # it held
