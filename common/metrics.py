@@ -214,7 +214,7 @@ def service_readings(health: dict[str, Any]) -> Iterator[Reading]:
         yield reading(
             "tick_cost_seconds",
             "gauge",
-            "Measured cost of one robot tick.",
+            "Marginal wall time of one more robot tick in a batch.",
             admission["cost_ms"] / 1000.0,
         )
 

@@ -7,6 +7,7 @@ session opens, so a misconfigured edge exits with the reason instead of half ser
 
 from __future__ import annotations
 
+import gc
 import logging
 import threading
 import time
@@ -117,17 +118,31 @@ def close_services(services: Sequence[ZenohService]) -> None:
         service.close()
 
 
+def freeze_startup_heap() -> None:
+    """Put what the process loaded before serving (torch, the policy, the maps: it lives as
+    long as the process) out of the garbage collector's reach, so its full collections scan
+    only what serving allocates; over torch's objects each one paused a worker for tens of
+    ms. Only for a process that serves and then exits (`sacplanner serve`, a worker
+    process): frozen objects are never collected."""
+    gc.collect()
+    gc.freeze()
+
+
 def run_edge(
     settings: EdgeSettings,
     only: Sequence[str] | None = None,
     stop: threading.Event | None = None,
     ready: threading.Event | None = None,
+    freeze_heap: bool = False,
 ) -> None:
-    """Serve until `stop` is set (forever if None); `ready` is set once every service serves."""
+    """Serve until `stop` is set (forever if None); `ready` is set once every service serves.
+    `freeze_heap`: `freeze_startup_heap` once serving (a process of its own)."""
     names = selected_services(only)
     stages = make_stages(settings, names)
     with metrics_endpoint(settings.metrics), open_session(settings.zenoh) as session:
         services = start_services(session, settings, stages)
+        if freeze_heap:
+            freeze_startup_heap()
         try:
             log.info(
                 "edge serving %s on %s (%s mode)",
@@ -147,13 +162,17 @@ def run_worker(
     replicas: int = 1,
     stop: threading.Event | None = None,
     ready: Any = None,
+    freeze_heap: bool = False,
 ) -> None:
-    """Serve as one pipeline worker until `stop` is set; `ready` (an Event) once serving."""
+    """Serve as one pipeline worker until `stop` is set; `ready` (an Event) once serving.
+    `freeze_heap`: `freeze_startup_heap` once serving (a process of its own)."""
     stages = make_stages(settings, SERVICE_NAMES)  # before the session: bad settings fail first
     with metrics_endpoint(settings.metrics), open_session(settings.zenoh) as session:
         worker = PipelineWorker(
             session, stages["costmap"], stages["waypoint"], stages["inference"], settings, replicas
         ).start()
+        if freeze_heap:
+            freeze_startup_heap()
         try:
             log.info(
                 "worker %s serving on %s",

@@ -71,8 +71,11 @@ def serve_workers(
     replicas: int = 1,
     stop: threading.Event | None = None,
     ready: threading.Event | None = None,
+    freeze_heap: bool = False,
 ) -> None:
-    """Run `workers` worker processes until `stop` is set; `ready` once every one serves."""
+    """Run `workers` worker processes until `stop` is set; `ready` once every one serves.
+    `freeze_heap`: a lone worker, run in this process, freezes its startup heap (edge.py);
+    worker processes always do."""
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     if not 1 <= replicas <= workers:
@@ -83,7 +86,11 @@ def serve_workers(
         # in this process (a crash ends `serve`; the deployment's restart policy restarts it).
         # It loads its map and policy before it opens a session: bad settings fail first.
         run_worker(
-            settings.model_copy(update={"instance": f"{settings.instance}-w0"}), 1, stop, ready
+            settings.model_copy(update={"instance": f"{settings.instance}-w0"}),
+            1,
+            stop,
+            ready,
+            freeze_heap,
         )
         return
     _preflight(settings)  # the workers load in processes of their own: check here first
@@ -180,7 +187,7 @@ def _worker_main(settings_json: dict, replicas: int, ready: Any) -> None:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    run_worker(EdgeSettings(**settings_json), replicas, stop, ready)
+    run_worker(EdgeSettings(**settings_json), replicas, stop, ready, freeze_heap=True)
 
 
 def _local(endpoints: list[str]) -> list[str]:

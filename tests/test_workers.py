@@ -4,6 +4,7 @@ leaving, every robot served again by the other, with no stale command ever appli
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -280,9 +281,38 @@ def test_admission_capacity_follows_the_measured_cost_and_sheds_the_last_admitte
     assert all(admission.admit(r) for r in robots)  # no cost measured yet: all welcome
     assert admission.record_cost(0.010 * 4, 4) == robots[16:]  # 10 ms a tick: 0.16 s / 16
     assert admission.capacity == 16 and not admission.admit("late")
-    for _ in range(200):  # the cost falls to 5 ms: room for 32
+    for _ in range(400):  # the cost falls to 5 ms: room for 32
         admission.record_cost(0.005, 1)
     assert admission.capacity in (31, 32) and admission.admit("late")  # the average, from above
+
+
+def test_admission_counts_a_batchs_fixed_cost_once_not_per_tick():
+    # Batches of 1 to 8 ticks costing 2 ms each plus 1 ms per tick: under load the fixed
+    # part is shared, so the capacity is what the 1 ms marginal cost allows (0.16 s / 1 ms),
+    # where a mean per tick of batches of one (3 ms) would allow a third of it.
+    admission = Admission(AdmissionParams(utilisation=0.8, tick_period_s=0.2))
+    for i in range(200):
+        k = 1 + i % 8
+        admission.record_cost(0.002 + 0.001 * k, k)
+    assert admission.cost_s == pytest.approx(0.001, rel=1e-6)
+    assert admission.overhead_s == pytest.approx(0.002, rel=1e-6)
+    assert admission.capacity == 160
+
+
+def test_admission_without_varied_batches_or_a_sane_line_uses_the_mean_per_tick():
+    steady = Admission(AdmissionParams(utilisation=0.8, tick_period_s=0.2))
+    for _ in range(50):
+        steady.record_cost(0.004, 1)  # a lone robot: a and b cannot be told apart
+    assert (steady.overhead_s, steady.cost_s) == (0.0, pytest.approx(0.004))
+    assert steady.capacity == 40
+    # Larger batches that came out cheaper per batch than small ones (noise, a cold cache):
+    # no negative line, and never a marginal cost below 40% of the mean per tick.
+    noisy = Admission(AdmissionParams(utilisation=0.8, tick_period_s=0.2))
+    for i in range(100):
+        noisy.record_cost(0.010 if i % 2 else 0.009, 1 if i % 2 else 9)
+    mean_per_tick = (0.010 + 0.009) / (1 + 9)
+    assert noisy.cost_s >= 0.4 * mean_per_tick - 1e-12
+    assert noisy.capacity <= math.floor(0.16 / (0.4 * mean_per_tick))
 
 
 @pytest.mark.timeout(120)

@@ -106,10 +106,10 @@ def run(args) -> int:
             raise ValueError("--workers runs whole pipelines; it does not combine with --only")
         with stop_on_signals(stop):
             if args.only:
-                run_edge(settings, args.only, stop)
+                run_edge(settings, args.only, stop, freeze_heap=True)
             else:
                 workers = args.workers if args.workers is not None else default_workers()
-                serve_workers(settings, workers, args.replicas_per_robot, stop)
+                serve_workers(settings, workers, args.replicas_per_robot, stop, freeze_heap=True)
     except (FileNotFoundError, MapFormatError, ValueError) as err:
         print(f"sacplanner serve: {err}", file=sys.stderr)
         return 2
