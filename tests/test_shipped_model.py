@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from sacplanner.cli import main
 from services.inference.planners.sac import DEFAULT_POLICY
@@ -36,6 +37,19 @@ def test_shipped_policy_loads_and_acts_on_a_batch():
     assert actions.shape == (5, 2) and np.isfinite(actions).all()
     assert (actions[:, 0] >= -0.3 - 1e-5).all() and (actions[:, 0] <= 0.5 + 1e-5).all()
     np.testing.assert_allclose(policy.act(states[2]), actions[2], atol=1e-5)
+
+
+def test_the_served_graph_acts_as_the_network_it_was_made_of():
+    # On the CPU, act() runs a TorchScript graph optimised for inference (fused, packed
+    # weights); it must give the eager modules' actions, for every batch size a fleet makes.
+    policy = SACPolicy.load(DEFAULT_POLICY, "cpu")
+    rng = np.random.default_rng(1)
+    for batch in (1, 2, 7, 32):
+        states = rng.integers(0, 256, (batch, *policy.obs_shape), dtype=np.uint8)
+        with torch.no_grad():
+            eager = policy.network(torch.as_tensor(states)).numpy()
+        np.testing.assert_allclose(policy.act(states), eager, rtol=0, atol=1e-5)
+    assert policy._served is not None  # the graph, not the modules, answered
 
 
 @pytest.mark.timeout(400)

@@ -7,6 +7,7 @@ checkpoint into them and acts with the mean of the squashed Gaussian.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -201,6 +202,7 @@ class SACPolicy:
         self.network = network.to(self.device).eval()
         self.meta = meta
         self.training = training or {}
+        self._served: torch.jit.ScriptModule | None = None  # built at the first act (CPU)
 
     @property
     def obs_shape(self) -> tuple[int, int, int]:
@@ -225,8 +227,31 @@ class SACPolicy:
         x = torch.as_tensor(states[None] if single else states, device=self.device)
         if tuple(x.shape[1:]) != self.obs_shape:
             raise ValueError(f"state shape {tuple(x.shape[1:])} != policy's {self.obs_shape}")
-        a = self.network(x).float().cpu().numpy()
+        a = self._forward(x).float().cpu().numpy()
         return a[0] if single else a
+
+    def _forward(self, x: torch.Tensor) -> torch.Tensor:
+        """The network on the CPU as a frozen TorchScript graph optimised for inference
+        (convolutions fused with their ReLU, weights packed once for oneDNN): half the time
+        of the eager modules for a fleet's batch, the same actions to within float rounding
+        (1e-7; tests/test_policy.py). Elsewhere, or with autocast convolutions, the modules.
+        Built at the first call; each new batch size pays a few ms once (its kernels)."""
+        if self.device.type != "cpu" or self.network.encoder.conv_dtype is not None:
+            return self.network(x)
+        if self._served is None:
+            self._served = _inference_graph(self.network, self.obs_shape)
+        return self._served(x)
+
+
+def _inference_graph(network: PolicyNetwork, obs_shape: tuple[int, ...]) -> torch.jit.ScriptModule:
+    """``network`` traced and optimised for CPU inference. TorchScript is deprecated upstream
+    in favour of torch.compile / torch.export, which compile C++ at run time (seconds per
+    process and per shape); with torch pinned (pyproject) the traced graph stays what it
+    is, so its notices are kept out of the edge's log."""
+    example = torch.zeros((1, *obs_shape), dtype=torch.uint8)
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        return torch.jit.optimize_for_inference(torch.jit.trace(network, example))
 
 
 def policy_blob(network: PolicyNetwork, meta: PolicyMeta, training: dict) -> dict:
