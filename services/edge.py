@@ -67,7 +67,9 @@ def _inference_stage(settings: EdgeSettings, _static_map: OccupancyGrid | None) 
         name: make_planner(name, settings.policy_path, settings.robot)
         for name in settings.planner_names()
     }
-    return InferenceStage(planners, settings.planner)
+    stage = InferenceStage(planners, settings.planner)
+    stage.warm_up(settings.max_batch)  # before serving: no tick waits for a first-time cost
+    return stage
 
 
 _STAGE_FACTORIES: dict[str, Callable[[EdgeSettings, OccupancyGrid | None], Any]] = {

@@ -230,6 +230,12 @@ class SACPolicy:
         a = self._forward(x).float().cpu().numpy()
         return a[0] if single else a
 
+    def warm_up(self, max_batch: int) -> None:
+        """Act once on every batch size up to ``max_batch``: the first pass of each size
+        builds its kernels (2-6 ms on a 2-core EPYC), which no served tick should wait for."""
+        for size in range(1, max_batch + 1):
+            self.act(np.zeros((size, *self.obs_shape), np.uint8))
+
     def _forward(self, x: torch.Tensor) -> torch.Tensor:
         """The network on the CPU as a frozen TorchScript graph optimised for inference
         (convolutions fused with their ReLU, weights packed once for oneDNN): half the time

@@ -90,6 +90,11 @@ class InferenceStage:
         self._clock = clock  # wall clock of the edge host, for trace entries
         self._choice: dict[str, str] = {}
 
+    def warm_up(self, max_batch: int) -> None:
+        """Every planner's one-time costs for batches up to ``max_batch``, paid now."""
+        for planner in self.planners.values():
+            planner.warm_up(max_batch)
+
     def set_planner(self, robot_id: str, name: str) -> None:
         """Plan this robot's next ticks with planner `name`; ValueError if none is loaded so."""
         if name not in self.planners:

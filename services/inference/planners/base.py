@@ -47,5 +47,9 @@ class LocalPlanner(ABC):
         """Commands for many robots; planners that gain from batching override this."""
         return [self.plan(i) for i in inputs]
 
+    def warm_up(self, max_batch: int) -> None:  # noqa: B027 - optional hook
+        """Pay the one-time costs of batches of up to ``max_batch`` before serving (the SAC
+        policy builds kernels per batch size), so no robot's tick pays them."""
+
     def forget(self, robot_id: str) -> None:  # noqa: B027 - optional hook, most planners are stateless
         """Forget one robot's history (the robot is gone)."""

@@ -50,5 +50,8 @@ class SACPlanner(LocalPlanner):
             for a, s in zip(actions, states, strict=True)
         ]
 
+    def warm_up(self, max_batch: int) -> None:
+        self.policy.warm_up(max_batch)
+
     def forget(self, robot_id: str) -> None:
         self.history.forget(robot_id)
