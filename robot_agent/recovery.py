@@ -16,6 +16,15 @@ rate) and its raw scan.
 - ``wait``: stand still, for a moving obstacle to go by.
 
 Each motion is bounded: by its distance or angle here, and by the edge's time for it.
+
+Both motions ask only for commands the shield will let through: each tick's candidates are
+checked against the newest scan by a shield of the robot's own geometry
+(``robot_agent.shield.SafetyShield``, the agent's real shield still filtering what comes
+out). A robot wedged at a tight turn, its corners a few cm from the walls, cannot turn on
+the spot either way and cannot back straight off; it can turn while creeping forward or
+back a few cm/s (a several-point turn), and back off along an arc, so ``turn_to_free``
+turns with the creep speed that lets it turn fastest (on the spot first) and ``back_off``
+bends its reverse arc until the shield lets it move.
 """
 
 from __future__ import annotations
@@ -28,12 +37,17 @@ from pydantic import BaseModel, Field
 
 from common.geometry import to_robot_frame, to_world_frame
 from common.messages import LaserScan
-from common.robot import DriveLimits
-from robot_agent.shield import scan_points
+from common.robot import DriveLimits, Footprint
+from robot_agent.shield import HELD_FRACTION, SafetyShield, scan_points
 
 Pose = tuple[float, float, float]
 ARRIVED_M = 0.03  # a back-off target this near is reached
 ALIGNED_RAD = 0.1  # a turn this near its heading is done
+# Forward speeds tried with a turn the shield refuses on the spot (m/s), least first: a few
+# cm of travel per second is enough to swing a wedged corner clear.
+TURN_CREEP_SPEEDS = (0.05, 0.1)
+# Turn rates tried with a back-off the shield refuses straight (fractions of w_max).
+BACK_OFF_BENDS = (0.25, 0.5, 1.0)
 
 
 class RecoveryMotionParams(BaseModel):
@@ -75,10 +89,15 @@ class RecoveryMotion:
     """Runs one robot-side recovery at a time; `command` gives each control tick's (v, w)."""
 
     def __init__(
-        self, params: RecoveryMotionParams | None = None, limits: DriveLimits | None = None
+        self,
+        params: RecoveryMotionParams | None = None,
+        limits: DriveLimits | None = None,
+        footprint: Footprint | None = None,
     ):
         self.params = params or RecoveryMotionParams()
         self.limits = limits or DriveLimits()
+        # The shield's check with the robot's geometry, to ask only for what it lets through.
+        self._check = SafetyShield(footprint, self.limits)
         self.trail = PoseTrail(self.params.trail_m, self.params.trail_spacing_m)
         self.running: str | None = None
         self._target: tuple[float, float] | float | None = None  # back-off point or heading
@@ -94,6 +113,7 @@ class RecoveryMotion:
         """`set_scan` with the scan already turned into points (`scan_points`; only read)."""
         self._points = points
         self._scan_pose = pose
+        self._check.set_points(points, pose)
 
     def record(self, pose: Pose) -> None:
         """Called every control tick outside a recovery: the trail to back off along."""
@@ -139,12 +159,21 @@ class RecoveryMotion:
         if distance < ARRIVED_M:
             return 0.0, 0.0
         v = -min(self.params.back_off_speed, abs(self.limits.v_min))
-        if local[0] >= 0.0:  # the target is not behind (the robot turned): straight back
-            return v, 0.0
-        # Pure pursuit in reverse: the arc tangent to the heading through the target.
-        curvature = 2.0 * local[1] / distance**2
-        w = max(-self.limits.w_max, min(self.limits.w_max, v * curvature))
-        return v, w
+        w = 0.0  # the target is not behind (the robot turned): straight back
+        if local[0] < 0.0:
+            # Pure pursuit in reverse: the arc tangent to the heading through the target.
+            curvature = 2.0 * local[1] / distance**2
+            w = max(-self.limits.w_max, min(self.limits.w_max, v * curvature))
+        if self._admitted(v, w, pose) is not None:
+            return v, w
+        # Held: the reverse arc bent either way, the least bend that lets it move.
+        for bend in BACK_OFF_BENDS:
+            for sign in (1.0, -1.0) if w >= 0.0 else (-1.0, 1.0):
+                w_try = w + sign * bend * self.limits.w_max
+                w_try = max(-self.limits.w_max, min(self.limits.w_max, w_try))
+                if self._admitted(v, w_try, pose) is not None:
+                    return v, w_try
+        return v, w  # nothing moves it: the shield refuses, and the edge hears so
 
     def _turn(self, pose: Pose, refused: bool) -> tuple[float, float]:
         remaining = math.remainder(self._target - pose[2], 2.0 * math.pi)
@@ -153,7 +182,40 @@ class RecoveryMotion:
         if self._turn_sign == 0.0 and refused:  # the shorter way is blocked: once, the other
             self._turn_sign = -math.copysign(1.0, remaining)
         sign = self._turn_sign or math.copysign(1.0, remaining)
-        return 0.0, sign * min(self.params.turn_speed, self.limits.w_max)
+        for way in (sign, -sign):
+            command = self._turning(way, pose)
+            if command is not None:
+                if way != sign:  # the shield lets it turn only the other way round
+                    self._turn_sign = way
+                return command
+        return 0.0, sign * min(self.params.turn_speed, self.limits.w_max)  # refused: heard
+
+    def _turning(self, way: float, pose: Pose) -> tuple[float, float] | None:
+        """The command turning `way` (+1 left) fastest that the shield lets through: on the
+        spot, else creeping back towards where the recovery started or away from it; None
+        when none turns it."""
+        w = way * min(self.params.turn_speed, self.limits.w_max)
+        x, y, yaw = pose
+        ahead = (x - self._start[0]) * math.cos(yaw) + (y - self._start[1]) * math.sin(yaw)
+        back_first = -1.0 if ahead > 0.0 else 1.0  # creep back over where it started
+        best, best_rate = None, HELD_FRACTION * self.limits.w_max
+        for v in (0.0, *(d * c for c in TURN_CREEP_SPEEDS for d in (back_first, -back_first))):
+            got = self._admitted(v, w, pose)
+            if got is not None and way * got[1] > best_rate + 1e-9:
+                best, best_rate = (v, w), way * got[1]
+                if v == 0.0 and best_rate >= 0.5 * abs(w):
+                    break  # on the spot at half its rate or more: it need not move
+        return best
+
+    def _admitted(self, v: float, w: float, pose: Pose) -> tuple[float, float] | None:
+        """What the shield would make of (v, w) here; None where it would hold the robot."""
+        if self._points is None:
+            return None
+        v_out, w_out, state = self._check.filter(v, w, pose)
+        held = abs(v_out) < HELD_FRACTION * self.limits.v_max and (
+            abs(w_out) < HELD_FRACTION * self.limits.w_max
+        )
+        return None if state == "shield_stop" or held else (v_out, w_out)
 
     def freest_direction(self, pose: Pose) -> float:
         """Angle from the heading (rad, in (-pi, pi]) of the sector with the farthest nearest

@@ -67,8 +67,13 @@ EVENTS = ("stuck", "recoveries", "reached", "aborted", "cancelled")
 
 class RecoveryParams(BaseModel):
     order: list[str] = Field(
-        default_factory=lambda: list(RECOVERY_BEHAVIOURS),
-        description="Recoveries tried on a stuck robot, in this order (sp_handoff only for SAC).",
+        default_factory=lambda: [
+            "sp_handoff",
+            *(n for n in RECOVERY_BEHAVIOURS if n != "sp_handoff"),
+        ],
+        description="Recoveries tried on a stuck robot, in this order (sp_handoff only for SAC: "
+        "first, because a stuck SAC robot is most often its policy asking again and again for "
+        "a motion the shield refuses, which the SP planner does not; docs/results.md).",
     )
     back_off_s: float = Field(2.5, ge=0, description="Time given to back_off, s.")
     turn_to_free_s: float = Field(3.0, ge=0, description="Time given to turn_to_free, s.")
@@ -146,6 +151,7 @@ class _Followed:
     recoveries: int = 0
     recovery: str | None = None
     recovery_until: float = 0.0
+    recovery_refused: int = 0  # ticks in a row the shield refused the running recovery's commands
     next_index: int = 0  # into the recovery order; back to 0 after progress
     progressed_at_recovery: int = 0
     first_tick: bool = True
@@ -296,6 +302,12 @@ class GoalSupervisor:
                 self._retry_plan(robot_id, followed, t, plan_status)
                 return
         if followed.recovery is not None:
+            refused = followed.recovery == "sp_handoff" and shield == "shield_stop"
+            followed.recovery_refused = followed.recovery_refused + 1 if refused else 0
+            if followed.recovery_refused >= self.params.progress.max_refused_ticks:
+                # The SP planner's commands are refused as the policy's were: it is not
+                # driving, so its remaining time goes to the next recovery.
+                followed.recovery_until = min(followed.recovery_until, t)
             if t < followed.recovery_until:
                 return
             log.info("robot %s: recovery %s ended", robot_id, followed.recovery)
@@ -325,6 +337,7 @@ class GoalSupervisor:
             return
         followed.recovery = name
         followed.recovery_until = since + rp.duration(name)
+        followed.recovery_refused = 0
         followed.recoveries += 1
         followed.history.append(name)
         followed.changed = True

@@ -12,6 +12,13 @@ stood, or crept on a command the planner did not ask for), and ``max_refused_tic
 refused ticks in a row are stuck at once: the planner keeps asking for a motion the robot
 will not make, and waiting out the full window would not change that.
 
+A robot the shield holds back on every tick (each command slowed or refused) for
+``held_window_s`` and that covered less than the progress rate asks for in that time
+(``min_progress_m`` x ``held_window_s`` / ``progress_timeout_s``) is stuck too: its planner
+keeps fighting the shield, a wall at a tight turn creeping by at a few cm/s, and the full
+window would only spend the time a recovery needs. Creeping on at the shield's creep speed
+(a quarter of the top speed, 0.375 m in 3 s) is progress.
+
 Time is the robot's own clock (the stamps of its odometry), so the checker works the same
 on a deployed robot and in the simulated closed loop.
 """
@@ -19,6 +26,7 @@ on a deployed robot and in the simulated closed loop.
 from __future__ import annotations
 
 import math
+from collections import deque
 
 from pydantic import BaseModel, Field
 
@@ -47,6 +55,18 @@ class ProgressParams(BaseModel):
         "(10 = 2 s at 5 Hz: longer than the shield's refusal of a pedestrian crossing close).",
     )
 
+    held_window_s: float = Field(
+        3.0,
+        gt=0,
+        description="Ticks in a row the shield held back (slowed or refused) for this long, s, "
+        "with less than the progress rate covered, are stuck.",
+    )
+
+    @property
+    def held_progress_m(self) -> float:
+        """What a robot must cover in held_window_s while the shield holds it back, m."""
+        return self.min_progress_m * self.held_window_s / self.progress_timeout_s
+
 
 class ProgressChecker:
     """One robot's progress since its window started."""
@@ -58,12 +78,14 @@ class ProgressChecker:
         self.refused_ticks = 0  # in a row
         self.refused_total = 0
         self.progressed = 0  # windows in which the robot covered min_progress_m
+        self._held: deque[tuple[float, float, float]] = deque()  # x, y, t of held ticks in a row
 
     def reset(self, x: float, y: float, t: float, *, after_recovery: bool = False) -> None:
         """Start a new window here and now (a new goal, progress, or a recovery just ended:
         then the window is `retry_timeout_s` long)."""
         self._anchor = (x, y, t)
         self.refused_ticks = 0
+        self._held.clear()
         p = self.params
         self._timeout_s = p.retry_timeout_s if after_recovery else p.progress_timeout_s
 
@@ -82,7 +104,24 @@ class ProgressChecker:
             self.reset(x, y, t)
             self.progressed += 1
             return False
-        return t - t0 >= self._timeout_s or self.refused_ticks >= self.params.max_refused_ticks
+        return (
+            t - t0 >= self._timeout_s
+            or self.refused_ticks >= self.params.max_refused_ticks
+            or self._held_back(x, y, t, shield)
+        )
+
+    def _held_back(self, x: float, y: float, t: float, shield: ShieldVerdict) -> bool:
+        """Whether the shield has held the robot back for held_window_s, with less than the
+        progress rate covered since."""
+        if shield == "clear":
+            self._held.clear()
+            return False
+        self._held.append((x, y, t))
+        window = self.params.held_window_s
+        while len(self._held) > 1 and t - self._held[1][2] >= window:
+            self._held.popleft()  # keep the newest pose at least a window old
+        hx, hy, ht = self._held[0]
+        return t - ht >= window and math.hypot(x - hx, y - hy) < self.params.held_progress_m
 
     @property
     def deadline(self) -> float | None:

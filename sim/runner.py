@@ -157,9 +157,9 @@ class ClosedLoop:
                 request_replan=self.waypoint_stage.request_replan,
             )
         self.inference = InferenceStage(planners, planner.name)
-        self.motion = RecoveryMotion(recovery_motion, self.limits)
         self._verdict: ShieldVerdict = "clear"  # the shield's on the last tick's command
         self.world: World = scenario.world_factory()
+        self.motion = RecoveryMotion(recovery_motion, self.limits, self.world.footprint)
         sx, sy, syaw = scenario.start
         j = pose_jitter
         self.robot = RobotState(

@@ -19,8 +19,9 @@ def forward(envs, obs):
     return np.tile([0.5, 0.0], (len(envs), 1))
 
 
-def applied_commands(wrap) -> np.ndarray:
-    """The commands `wrap(forward)` applied over one doorway episode (it runs into a wall)."""
+def applied_commands(wrap) -> tuple[np.ndarray, dict]:
+    """The commands `wrap(forward)` applied over one doorway episode (it runs into a wall),
+    and the episode's result."""
     act, applied = wrap(forward), []
 
     def recording(envs, obs):
@@ -28,21 +29,29 @@ def applied_commands(wrap) -> np.ndarray:
         applied.append(actions[0].copy())
         return actions
 
+    if hasattr(act, "episode_detail"):
+        recording.episode_detail = act.episode_detail
     (result,) = run_episodes(recording, 1, 0, EnvParams(), 1, "doorway")
+    return np.array(applied), result
+
+
+def test_held_back_by_the_shield_the_robot_is_handed_to_sp_before_the_progress_window_ends():
+    shielded, result = applied_commands(shielded_actor)
     assert result["outcome"] == "timeout"  # it never finds the door
-    return np.array(applied)
-
-
-def test_held_by_the_shield_the_robot_backs_off_only_with_the_recoveries():
-    shielded = applied_commands(shielded_actor)
-    assert (shielded[:, 0] >= 0.0).all()  # the shield alone holds it at the wall for good
-    recovering = applied_commands(recovering_actor)
-    reversed_at = np.flatnonzero(recovering[:, 0] < 0.0)
-    assert len(reversed_at) > 0  # back_off
-    # Before that it stood, held by the shield (under 5% of top speed), long enough to be
-    # declared stuck on the refusals.
-    held = np.abs(recovering[: reversed_at[0], 0]) < 0.05 * 0.5
-    assert held[-ProgressParams().max_refused_ticks :].all()
+    assert result["stood_m"] < 0.5  # a stand-off: held at the wall for good
+    assert (shielded[:, 0] >= 0.0).all() and (np.abs(shielded[:, 1]) < 0.1).all()
+    recovering, result = applied_commands(recovering_actor)
+    # The shield slows it to a crawl at the wall, never refusing outright: the held rule,
+    # not the refusals, declares it stuck, and the SAC robot goes to the SP planner first.
+    assert result["refused"] == 0
+    assert result["recoveries"][0] == "sp_handoff"
+    params = ProgressParams()
+    handed = int(np.flatnonzero(np.abs(recovering[:, 1]) >= 0.1)[0])  # SP's first: a turn
+    assert handed * 0.2 < params.progress_timeout_s  # sooner than the progress window
+    # In the held window before, it crept less than the progress rate asks for.
+    window = round(params.held_window_s / 0.2)
+    assert 0.0 < recovering[handed - window : handed, 0].sum() * 0.2 < params.held_progress_m
+    assert result["stood_m"] >= 0.5  # not stood off
 
 
 def test_eval_with_recoveries_needs_the_shield_and_reports_both(tmp_path, capsys):

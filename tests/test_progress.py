@@ -89,22 +89,40 @@ def test_a_slowed_command_still_makes_progress():
     assert checker.progressed > 0
 
 
+def test_a_robot_the_shield_holds_back_to_a_crawl_is_stuck_after_the_held_window():
+    params = ProgressParams()
+    crawl = 0.5 * params.held_progress_m / params.held_window_s  # half the rate asked for
+    checker = ProgressChecker(params)
+    stuck = [checker.update(crawl * k * TICK, 0.0, k * TICK, "shield_slow") for k in range(60)]
+    assert stuck.index(True) * TICK == pytest.approx(params.held_window_s)
+    assert params.held_window_s < params.progress_timeout_s
+    # Creeping on at the shield's creep speed (a quarter of 0.5 m/s) is progress, and a clear
+    # tick between held ones starts the held window over.
+    checker = ProgressChecker(params)
+    assert not any(
+        checker.update(0.125 * k * TICK, 0.0, k * TICK, "shield_slow") for k in range(60)
+    )
+    checker = ProgressChecker(params)
+    verdicts = ["clear" if k % 10 == 9 else "shield_slow" for k in range(45)]
+    assert not any(checker.update(0.0, 0.0, k * TICK, v) for k, v in enumerate(verdicts))
+
+
 # --- the goal supervisor --------------------------------------------------------------------
 
 
 def test_a_robot_that_never_moves_gets_every_recovery_in_order_then_is_aborted_with_the_reason():
     supervisor = GoalSupervisor()
     planned, results = drive(supervisor, 600)
-    assert supervisor.history("r1") == list(RECOVERY_BEHAVIOURS)
+    order = RecoveryParams().order
+    assert sorted(order) == sorted(RECOVERY_BEHAVIOURS) and order[0] == "sp_handoff"
+    assert supervisor.history("r1") == order
     ended = [r for r in results if r.outcome != "active"]
     assert ended[0].outcome == "aborted"
     assert ended[0].reason == f"stuck after {len(RECOVERY_BEHAVIOURS)} recoveries"
     assert ended[0].recoveries == len(RECOVERY_BEHAVIOURS)
     # Each recovery was on the waypoints planned on while it ran, in the same order.
     seen = [wp.recovery for wp in planned if wp.recovery is not None]
-    assert [name for k, name in enumerate(seen) if k == 0 or seen[k - 1] != name] == list(
-        RECOVERY_BEHAVIOURS
-    )
+    assert [name for k, name in enumerate(seen) if k == 0 or seen[k - 1] != name] == order
     assert planned[-1].goal_outcome == "aborted"
     # The first stuck comes after the progress timeout, from the goal's first tick.
     first = next(k for k, wp in enumerate(planned) if wp.recovery is not None)
@@ -165,13 +183,13 @@ def test_sp_handoff_is_tried_only_for_the_sac_planner():
 
 def test_progress_after_a_recovery_starts_the_order_over():
     supervisor = GoalSupervisor(GoalParams(recovery=RecoveryParams(max_recoveries=3)))
-    _, _ = drive(supervisor, 60)  # stuck at 10 s: back_off
-    assert supervisor.history("r1") == ["back_off"]
+    _, _ = drive(supervisor, 60)  # stuck at 10 s: the SP hand-off first (SAC)
+    assert supervisor.history("r1") == ["sp_handoff"]
     # It moves on (1 m in 10 s), then stands again.
     moved = drive(supervisor, 50, start=60, position=lambda seq: (0.02 * (seq - 60), 0.0))
     assert moved[1][-1].outcome == "active"
     drive(supervisor, 200, start=110, position=lambda seq: (1.0, 0.0))
-    assert supervisor.history("r1") == ["back_off", "back_off", "turn_to_free"]
+    assert supervisor.history("r1") == ["sp_handoff", "sp_handoff", "back_off"]
     assert supervisor.snapshot()["r1"]["reason"] == "stuck after 3 recoveries"
 
 

@@ -19,6 +19,7 @@ from waiting import wait_for
 from common import keys
 from common.codec import decode
 from common.config import AgentZenohSettings, ZenohSettings
+from common.geometry import to_robot_frame
 from common.grid import OccupancyGrid, empty_grid, save_map
 from common.messages import GoalResult, Odometry, Status, VelocityCommand
 from common.robot import DriveLimits, LidarParams
@@ -26,7 +27,7 @@ from common.transport import open_session_retrying
 from robot_agent.agent import AgentSettings, RobotAgent
 from robot_agent.drivers.base import GoalPose
 from robot_agent.recovery import RecoveryMotion, RecoveryMotionParams
-from robot_agent.shield import planner_verdict
+from robot_agent.shield import HELD_FRACTION, SafetyShield, planner_verdict
 from sacplanner.cli import main
 from sacplanner.commands.health import query_health
 from services.edge import EdgeSettings
@@ -107,6 +108,36 @@ def test_turn_to_free_turns_the_other_way_round_once_the_shield_refuses_the_shor
     assert motion.command("turn_to_free", pose, refused=True)[1] > 0.0  # and it keeps to it
     poses, _ = drive(motion, "turn_to_free", pose, 10.0)
     assert poses[-1][2] == pytest.approx(3 * math.pi / 2, abs=0.1)  # 270 degrees left
+
+
+def test_wedged_in_a_corridor_turn_to_free_creeps_through_the_turn_the_shield_refuses_on_the_spot():
+    # A 0.6-m corridor along x, the robot 49 degrees across it and 2 cm off its middle: its
+    # corners are so near both walls that the shield holds a turn on the spot either way.
+    xs = np.arange(-2.0, 2.0, 0.01)
+    walls = np.concatenate([np.stack([xs, np.full_like(xs, sy)], axis=1) for sy in (0.3, -0.3)])
+    shield, motion = SafetyShield(), RecoveryMotion()
+    pose = (0.0, 0.02, 0.85)
+    shield.set_points(to_robot_frame(walls, *pose))
+    for w in (0.8, -0.8):
+        v_out, w_out, state = shield.filter(0.0, w)
+        assert state == "shield_stop" or abs(w_out) < HELD_FRACTION * DriveLimits().w_max
+    motion.set_points(to_robot_frame(walls, *pose), pose)
+    target = pose[2] + motion.freest_direction(pose)
+    first = motion.command("turn_to_free", pose)
+    assert first[0] != 0.0 and first[1] != 0.0  # a turn while creeping, not on the spot
+    refused = 0
+    for _ in range(round(4.0 / DT)):  # the agent's loop: the motion, then the real shield
+        points = to_robot_frame(walls, *pose)
+        motion.set_points(points, pose)
+        shield.set_points(points)
+        v, w, state = shield.filter(*motion.command("turn_to_free", pose))
+        refused += state == "shield_stop"
+        x, y, yaw = pose
+        pose = (x + v * math.cos(yaw) * DT, y + v * math.sin(yaw) * DT, yaw + w * DT)
+    assert refused == 0
+    # It turned to its freest direction, staying where it was in the corridor.
+    assert abs(math.remainder(pose[2] - target, 2 * math.pi)) < 0.15
+    assert math.dist(pose[:2], (0.0, 0.02)) < 0.05
 
 
 def test_wait_stands_still():
@@ -264,9 +295,12 @@ def test_facing_a_wall_the_shields_refusals_reach_the_edge_are_no_progress_and_i
             refused = [o for o in w.odometry if o.shield == "shield_stop"]
         assert refused, "no refusal reached the edge"
         first_recovery = next(res for res in w.results if res.recovery is not None)
-        assert first_recovery.recovery == "back_off"
+        # The split deployment's waypoint service does not know the robot's planner, so it
+        # tries the SP hand-off (first for SAC) for every robot; the worker knows it is SP.
+        expected = ["back_off"] if edge == "worker" else ["sp_handoff", "back_off"]
+        assert first_recovery.recovery == expected[0]
         assert first_recovery.stamp >= refused[0].stamp  # declared after the refusals came
-        assert w.recoveries()[0] == "back_off"
+        assert w.recoveries()[: len(expected)] == expected
         status = w.status_where(lambda s: s.goal_outcome == "reached")
         assert status is not None and status.recoveries >= 1
         assert r.robot.collision is None

@@ -16,6 +16,11 @@ from services.inference.checkpoint import PolicyMeta
 from training.env import OUTCOMES, EnvParams, PolarNavEnv
 
 Z95 = 1.959963984540054
+# A timeout is a stand-off when the robot stood for the last STANDOFF_WINDOW_S of it: every
+# pose then within STANDOFF_M of where it ended (the edge's progress checker's window and
+# distance, services.progress); otherwise it was a slow run.
+STANDOFF_WINDOW_S = 10.0
+STANDOFF_M = 0.5
 
 
 def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
@@ -59,7 +64,9 @@ def run_episodes(
     family: str | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> list[dict]:
-    """Run ``episodes`` episodes in lock-step environments; ``act(envs, obs_batch)``."""
+    """Run ``episodes`` episodes in lock-step environments; ``act(envs, obs_batch)``. An
+    actor with an ``episode_detail(env)`` adds its own fields to each episode's result."""
+    describe = getattr(act, "episode_detail", None)
     num_envs = max(1, min(num_envs, episodes))
     envs = [PolarNavEnv(params) for _ in range(num_envs)]
     # Episode k is (split, seed, k): the same set whatever the number of environments.
@@ -88,7 +95,9 @@ def run_episodes(
                         "steps": env.steps,
                         # tells a collision at the waypoint from one on the way there
                         "end_distance": info["distance"],
+                        "stood_m": stood_m(env),
                     }
+                    | (describe(env) if describe else {})
                 )
                 returns[i] = 0.0
                 if progress:
@@ -101,14 +110,34 @@ def run_episodes(
     return sorted(results, key=lambda r: r["index"])
 
 
+def stood_m(env: PolarNavEnv) -> float:
+    """How far the robot moved over the last STANDOFF_WINDOW_S of its episode, m: the
+    farthest of its poses then from where it ended."""
+    steps = max(1, round(STANDOFF_WINDOW_S / env.params.dt))
+    xy = np.array([pose[:2] for pose in env.trajectory[-(steps + 1) :]])
+    return float(np.hypot(*(xy - xy[-1]).T).max())
+
+
+def is_standoff(result: dict) -> bool:
+    return result["outcome"] == "timeout" and result.get("stood_m", math.inf) < STANDOFF_M
+
+
 def report(results: list[dict], seed: int, split: str = "eval") -> dict:
     by_family: dict[str, list[str]] = defaultdict(list)
     for r in results:
         by_family[r["family"]].append(r["outcome"])
+    standoffs = [r for r in results if is_standoff(r)]
     return {
         "split": split,
         "seed": seed,
         "overall": rates([r["outcome"] for r in results]),
+        # timeouts where the robot stood its last STANDOFF_WINDOW_S (the rest: slow runs)
+        "standoffs": {
+            "count": len(standoffs),
+            "rate": len(standoffs) / len(results) if results else 0.0,
+            "ci95": list(wilson_interval(len(standoffs), len(results))),
+            "episodes": [r["index"] for r in standoffs],
+        },
         "mean_return": float(np.mean([r["return"] for r in results])) if results else 0.0,
         "mean_steps": float(np.mean([r["steps"] for r in results])) if results else 0.0,
         "per_family": {f: rates(o) for f, o in sorted(by_family.items())},

@@ -32,8 +32,9 @@ class _Robot:
         limits = env.params.limits
         self.shield = SafetyShield(env.episode.world.footprint, limits)
         self.goals = GoalSupervisor(params)
-        self.motion = RecoveryMotion(limits=limits)
+        self.motion = RecoveryMotion(limits=limits, footprint=env.episode.world.footprint)
         self.verdict = "clear"  # the shield's on the last command, as the odometry reports it
+        self.refused = 0  # commands the shield refused, recoveries' own included
 
     def command(self, env: PolarNavEnv, v: float, w: float, planned_by_sp) -> tuple[float, float]:
         t = env.steps * env.params.dt
@@ -53,7 +54,18 @@ class _Robot:
         self.shield.set_scan(scan)  # taken where the robot stands: no motion to undo
         v_out, w_out, state = self.shield.filter(v, w)
         self.verdict = planner_verdict((v, w), (v_out, w_out), state, self.shield.limits)
+        self.refused += self.verdict == "shield_stop"
         return v_out, w_out
+
+    def detail(self) -> dict:
+        """What the recoveries did in this episode, for its eval result."""
+        goal = self.goals.snapshot().get(ROBOT_ID, {})
+        return {
+            "recoveries": self.goals.history(ROBOT_ID),
+            "goal_outcome": goal.get("outcome", "active"),
+            "goal_reason": goal.get("reason", ""),
+            "refused": self.refused,
+        }
 
     def _waypoint(self, env: PolarNavEnv, t: float) -> Waypoint:
         ep = env.episode
@@ -90,4 +102,9 @@ def recovering_actor(actor: Callable, params: GoalParams | None = None) -> Calla
             actions[i] = robot.command(env, *actions[i], lambda e: expert_action(e, sp))
         return actions
 
+    def episode_detail(env: PolarNavEnv) -> dict:
+        robot = robots.get(id(env))
+        return robot.detail() if robot is not None and robot.episode is env.episode else {}
+
+    act.episode_detail = episode_detail
     return act

@@ -83,6 +83,11 @@ def print_report(rep: dict, title: str) -> None:
         table.add_row(name, str(r["episodes"]), *cells)
     Console().print(table)
     print(f"mean return {rep['mean_return']:.2f}, mean steps {rep['mean_steps']:.1f}")
+    standoffs, timeouts = rep["standoffs"]["count"], rep["overall"]["timeout"]["count"]
+    print(
+        f"stand-offs (timeouts where the robot stood its last 10 s): {standoffs} of "
+        f"{timeouts} timeouts, {100 * rep['standoffs']['rate']:.2f}% of episodes"
+    )
 
 
 def run(args) -> int:
