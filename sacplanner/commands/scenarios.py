@@ -30,6 +30,14 @@ def register(sub) -> None:
         help="the robot agent's safety shield between planner and drive: off (the paper's "
         "experiment: the planner alone), on, or both (rows NAME and NAME+shield)",
     )
+    p.add_argument(
+        "--recoveries",
+        choices=("off", "on", "both"),
+        default="off",
+        help="the edge's progress checking and recovery behaviours, as deployed "
+        "(services.goal_outcome; a goal they abort ends its run as aborted): off, on, or both "
+        "(rows NAME and NAME+rec)",
+    )
     p.set_defaults(func=run)
 
 
@@ -50,35 +58,44 @@ def summarise(results) -> dict:
         "reversing_s": mean("reversing_s", done),
         "spl": mean("spl", ms),
         "shield_s": mean("shield_s", ms),
+        "recoveries_per_run": float(np.mean([len(r.recoveries) for r in results])) if ms else 0.0,
+        "goal_aborted": [r.goal_reason for r in results if r.aborted == "goal_aborted"],
     }
 
 
 def run(args) -> int:
     from robot_agent.shield import SafetyShield
+    from services.goal_outcome import GoalParams
     from services.inference.registry import make_planner
     from sim.figures import plot_time_series, plot_trajectories
     from sim.runner import ClosedLoop
     from sim.scenarios.unix_maze import make_scenario
 
     made = {n: make_planner(n, args.policy) for n in args.planners.split(",")}
-    variants = {"off": [False], "on": [True], "both": [False, True]}[args.shield]
-    # Row name -> (planner, shielded)
+    switch = {"off": [False], "on": [True], "both": [False, True]}
+    # Row name -> (planner, shielded, recovering)
     planners = {
-        n + ("+shield" if shielded else ""): (planner, shielded)
+        n + ("+shield" if shielded else "") + ("+rec" if recovering else ""): (
+            planner,
+            shielded,
+            recovering,
+        )
         for n, planner in made.items()
-        for shielded in variants
+        for shielded in switch[args.shield]
+        for recovering in switch[args.recoveries]
     }
     cases = args.cases.split(",")
     jobs = [(c, n, i) for c in cases for n in planners for i in range(args.runs)]
     results = defaultdict(list)
     for case, name, i in track(jobs, description="closed-loop runs"):
         swap = case in ("c1", "c2") and i % 2 == 1  # the paper swaps start/goal for half
-        planner, shielded = planners[name]
+        planner, shielded, recovering = planners[name]
         loop = ClosedLoop(
             make_scenario(case, swap=swap),
             planner,
             seed=args.seed + i,
             shield=SafetyShield() if shielded else None,
+            recoveries=GoalParams() if recovering else None,
         )
         results[(case, name)].append(loop.run())
     table = {c: {n: summarise(results[(c, n)]) for n in planners} for c in cases}
@@ -119,6 +136,7 @@ def _print(table: dict) -> None:
         "reverse s",
         "SPL",
         "shield s",
+        "recov",
     ):
         t.add_column(col, justify="right")
     f = lambda v, d=2: "-" if v is None else f"{v:.{d}f}"  # noqa: E731
@@ -138,5 +156,6 @@ def _print(table: dict) -> None:
                 f(s["reversing_s"], 1),
                 f(s["spl"]),
                 f(s["shield_s"], 1),
+                f(s["recoveries_per_run"], 1),
             )
     Console().print(t)
