@@ -62,6 +62,7 @@ class PipelineWorker(ZenohService):
         "unpaired",
         "no_goal",
         "batches",
+        "planned",
         "moved_away",
         "refused",
         "released",
@@ -247,6 +248,7 @@ class PipelineWorker(ZenohService):
 
     def _plan_and_send(self, pairs: list[Pair]) -> None:
         self.counters.count("batches")
+        self.counters.count("planned", len(pairs))
         BATCH_SIZE.labels(self.instance).observe(len(pairs))
         commands, failures = plan_or_each(self.inference_stage, pairs)
         if failures:

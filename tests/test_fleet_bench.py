@@ -245,6 +245,12 @@ def test_the_bench_writes_exactly_its_keys_and_measures_its_own_cpu(tmp_path):
         assert size["rate_hz"] == 5.0 and size["refused_robots"] == 0
         assert 0 < size["p50_ms"] <= size["p99_ms"] and size["answered_fraction"] > 0.5
         assert 0 < size["generator_cpu_cores"] < size["edge_cpu_cores"]
+        # The one worker's own account of the window: the ticks it planned (about one per
+        # robot tick, never more than the robots sent) in batches of at least one.
+        (worker,) = size["workers"]
+        sent = size["robots"] * size["rate_hz"] * 2.0
+        assert 0.5 * sent <= worker["planned"] <= sent + 2 * size["robots"]
+        assert worker["mean_batch"] >= 1.0 and worker["cost_ms"] > 0
     assert figures["floor_p50_ms"] > 0
     passing = [size["robots"] for size in figures["sizes"] if passes(size)]
     by_size = {size["robots"]: size for size in figures["sizes"]}

@@ -59,7 +59,13 @@ REQUIRED_SIZE_KEYS = (
     "refused_robots",
     "edge_cpu_cores",
 )
-EXTRA_SIZE_KEYS = ("refusal_p99_ms", "generator_cpu_cores", "generator_lag_p99_ms", "stage_ms")
+EXTRA_SIZE_KEYS = (
+    "refusal_p99_ms",
+    "generator_cpu_cores",
+    "generator_lag_p99_ms",
+    "stage_ms",
+    "workers",
+)
 TOP_KEYS = ("sizes", "capacity_robots_per_core", "floor_p50_ms", "machine")
 
 
@@ -209,8 +215,10 @@ def measure(size: int, args, ticks: list) -> dict[str, Any]:
         _progress(f"{size} robot(s): warming up {args.warmup} s, then {args.duration} s")
         time.sleep(START_DELAY_S + args.warmup)
         start, own_start, edge_start = time.monotonic(), time.process_time(), tree_cpu_s(edge.pid)
+        workers_before = worker_healths(session)
         time.sleep(args.duration)
         end, own_end, edge_end = time.monotonic(), time.process_time(), tree_cpu_s(edge.pid)
+        workers = worker_figures(workers_before, worker_healths(session))
         edge.check_running()
         time.sleep(GRACE_S)
         fleet.stop()
@@ -230,6 +238,7 @@ def measure(size: int, args, ticks: list) -> dict[str, Any]:
         "generator_cpu_cores": round((own_end - own_start) / wall, 3),
         "generator_lag_p99_ms": figures["generator_lag_p99_ms"],
         "stage_ms": figures["stage_ms"],
+        "workers": workers,
     }
     _progress(
         f"{size} robot(s): p50 {result['p50_ms']} ms, p99 {result['p99_ms']} ms, answered "
@@ -237,6 +246,38 @@ def measure(size: int, args, ticks: list) -> dict[str, Any]:
         f"{result['edge_cpu_cores']} cores, generator {result['generator_cpu_cores']} cores"
     )
     return result
+
+
+def worker_healths(session) -> dict[str, dict[str, Any]]:
+    """The health answer of every pipeline worker of the edge, by instance."""
+    from sacplanner.commands.health import query_health
+    from services.sharding import WORKER_SERVICE
+
+    answers = query_health(session, [WORKER_SERVICE], timeout_s=3.0)
+    return {key: h for key, h in answers.items() if h.get("service") == WORKER_SERVICE}
+
+
+def worker_figures(before: dict[str, dict], after: dict[str, dict]) -> list[dict[str, Any]]:
+    """What each worker did in the window: ticks planned, their mean batch, and what its
+    admission measured at the end (marginal cost per tick, fixed cost per batch, capacity)."""
+    figures = []
+    for key in sorted(after):
+        now, then = after[key], before.get(key, {})
+        batches = now.get("batches", 0) - then.get("batches", 0)
+        planned = now.get("planned", 0) - then.get("planned", 0)
+        admission = now.get("admission", {})
+        figures.append(
+            {
+                "instance": now.get("instance"),
+                "planned": planned,
+                "mean_batch": round(planned / batches, 2) if batches else None,
+                "cost_ms": admission.get("cost_ms"),
+                "batch_overhead_ms": admission.get("batch_overhead_ms"),
+                "capacity": admission.get("capacity"),
+                "admitted": admission.get("admitted"),
+            }
+        )
+    return figures
 
 
 # -- capacity ------------------------------------------------------------------------------------
