@@ -214,7 +214,7 @@ def service_readings(health: dict[str, Any]) -> Iterator[Reading]:
         yield reading(
             "tick_cost_seconds",
             "gauge",
-            "Marginal wall time of one more robot tick in a batch.",
+            "Recent batches' wall time per robot tick.",
             admission["cost_ms"] / 1000.0,
         )
 

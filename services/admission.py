@@ -3,24 +3,24 @@
 Past capacity, answering every robot late would leave the whole fleet standing (the agent
 drops every stale command); refusing the robots beyond capacity keeps the others fresh.
 
-A worker's capacity is `max_robots` when set, else what its measured cost allows. A batch
-of k ticks takes about ``a + b * k`` of wall time: a fixed part ``a`` per batch (the
-policy's forward pass has one) and a marginal part ``b`` per tick (a costmap, a waypoint,
-a state, decoding, a publish). Under load the ticks that arrive during one batch make up
-the next, so a worker keeps up as long as a tick period's ticks cost less than the period
-in marginal time alone: the capacity is `utilisation` of a tick period (`tick_period_s`,
-the robots' scan period) divided by ``b``, and at that load a batch takes about
-``a / (1 - utilisation)``. ``a`` and ``b`` are a least-squares line through the recent
-batches (`CostModel`, exponentially forgotten); while the batches are all of one size the
-line is undetermined and the cost per tick is their mean time per tick (``a`` counted in
-full, so never an optimistic figure). Until a cost is measured every robot is admitted.
+A worker's capacity is `max_robots` when set, else what its measured cost per tick allows:
+`utilisation` of a tick period (`tick_period_s`, the robots' scan period) divided by the
+cost, the wall time from taking a batch of ticks to sending its commands per tick, over
+the recent batches (`COST_MEMORY_BATCHES`, exponentially forgotten). That is the cost at
+the current load: a batch's forward pass has a fixed part, shared by more ticks as the
+load grows, so the capacity rises with the robots admitted until the worker spends
+`utilisation` of its time on them, and no further: a worker near 100% busy answers late
+(its queue's tail grows; docs/results.md).
+Until a cost is measured every robot is admitted.
 
-Robots are admitted first come, first served. When the capacity falls below the robots
-admitted (the cost rose), the ones admitted last are released first, so the robots that
-were served keep being served. A refused robot is told so at each of its ticks (a
-`Refusal` on its `refusal` key, with `retry_after_s`; a worker decides at the tick's
-odometry and does not decode the scan of a robot it refused) and asked again at each of them:
-a slot freed (a robot left or moved to another worker) goes to the next robot that asks.
+Robots are admitted first come, first served. When the capacity falls clearly below the
+robots admitted (by more than `RELEASE_MARGIN`: the cost rose), the ones admitted last are
+released first, so the robots that were served keep being served; a smaller dip only stops
+new admissions, so a cost that wavers around the capacity does not make the last robots
+come and go. A refused robot is told so at each of its ticks (a `Refusal` on its
+`refusal` key, with `retry_after_s`; a worker decides at the tick's odometry and does not
+decode the scan of a robot it refused) and asked again at each of them: a slot freed (a
+robot left or moved to another worker) goes to the next robot that asks.
 """
 
 from __future__ import annotations
@@ -32,11 +32,8 @@ from pydantic import BaseModel, Field
 
 from common.robot import CONTROL_PERIOD_S
 
-COST_MEMORY_BATCHES = 50.0  # batches the cost model remembers (exponential forgetting)
-MIN_SIZE_SPREAD = 0.5  # batch sizes must vary by this much (std) before a line is fitted
-# A fitted marginal cost is taken as at least this share of the mean time per tick: a few
-# noisy batches must not make the worker admit far more robots than it can serve.
-MIN_MARGINAL_SHARE = 0.4
+COST_MEMORY_BATCHES = 100.0  # batches the cost remembers (exponential forgetting)
+RELEASE_MARGIN = 0.05  # admitted robots are released only beyond capacity * (1 + this)
 
 
 class AdmissionParams(BaseModel):
@@ -56,41 +53,6 @@ class AdmissionParams(BaseModel):
     )
 
 
-class CostModel:
-    """Wall time of a batch of k ticks as ``overhead_s + per_tick_s * k``, fitted by least
-    squares to the recent batches, each weighing ``1 / COST_MEMORY_BATCHES`` more than the
-    one before it. Not thread-safe (Admission's lock guards it)."""
-
-    def __init__(self, memory_batches: float = COST_MEMORY_BATCHES) -> None:
-        self._keep = 1.0 - 1.0 / memory_batches
-        self._sums = [0.0] * 5  # weights, k, k^2, t, t*k
-
-    @property
-    def measured(self) -> bool:
-        return self._sums[0] > 0.0
-
-    def add(self, seconds: float, ticks: int) -> None:
-        keep, k = self._keep, float(ticks)
-        for i, term in enumerate((1.0, k, k * k, seconds, seconds * k)):
-            self._sums[i] = keep * self._sums[i] + term
-
-    def fit(self) -> tuple[float, float] | None:
-        """(overhead_s, per_tick_s), or None before any batch. Falls back to the mean time
-        per tick (no overhead) when the sizes barely vary or the line makes no sense."""
-        w, sk, skk, st, stk = self._sums
-        if w <= 0.0 or sk <= 0.0:
-            return None
-        mean_k, mean_per_tick = sk / w, st / sk
-        variance = skk / w - mean_k * mean_k
-        if variance >= MIN_SIZE_SPREAD**2:
-            per_tick = (stk / w - mean_k * st / w) / variance
-            per_tick = max(per_tick, MIN_MARGINAL_SHARE * mean_per_tick)
-            overhead = st / w - per_tick * mean_k
-            if overhead >= 0.0:
-                return overhead, per_tick
-        return 0.0, mean_per_tick
-
-
 class Admission:
     """The robots admitted by one worker, in the order they were admitted. Thread-safe."""
 
@@ -98,20 +60,15 @@ class Admission:
         self.params = params or AdmissionParams()
         self._lock = threading.Lock()
         self._admitted: dict[str, None] = {}  # insertion-ordered set
-        self._model = CostModel()
-        self._fit: tuple[float, float] | None = None  # (overhead_s, per_tick_s)
+        self._keep = 1.0 - 1.0 / COST_MEMORY_BATCHES
+        self._batch_s = 0.0  # recent batches' wall time, exponentially weighted
+        self._ticks = 0.0  # and their ticks
 
     @property
     def cost_s(self) -> float | None:
-        """The marginal wall time of one more robot tick in a batch, s (None until measured)."""
+        """The recent batches' wall time per robot tick, s (None until measured)."""
         with self._lock:
-            return None if self._fit is None else self._fit[1]
-
-    @property
-    def overhead_s(self) -> float | None:
-        """The fixed wall time of a batch, s (None until measured)."""
-        with self._lock:
-            return None if self._fit is None else self._fit[0]
+            return self._cost()
 
     @property
     def capacity(self) -> int | None:
@@ -154,20 +111,25 @@ class Admission:
         if robots <= 0:
             return []
         with self._lock:
-            self._model.add(seconds, robots)
-            self._fit = self._model.fit()
+            self._batch_s = self._keep * self._batch_s + seconds
+            self._ticks = self._keep * self._ticks + robots
             capacity = self._capacity()
-            excess = len(self._admitted) - capacity if capacity is not None else 0
-            released = list(self._admitted)[len(self._admitted) - excess :] if excess > 0 else []
+            if capacity is None or len(self._admitted) <= capacity * (1.0 + RELEASE_MARGIN):
+                return []
+            released = list(self._admitted)[capacity:]
             for robot_id in released:
                 del self._admitted[robot_id]
             return released
+
+    def _cost(self) -> float | None:
+        return self._batch_s / self._ticks if self._ticks > 0.0 else None
 
     def _capacity(self) -> int | None:
         p = self.params
         if p.max_robots is not None:
             return p.max_robots
-        if self._fit is None or self._fit[1] <= 0:
+        cost = self._cost()
+        if cost is None or cost <= 0:
             return None
         # The epsilon keeps 0.16 / 0.004 at 40, not the 39.999... floating point makes of it.
-        return max(1, math.floor(p.utilisation * p.tick_period_s / self._fit[1] + 1e-9))
+        return max(1, math.floor(p.utilisation * p.tick_period_s / cost + 1e-9))

@@ -128,12 +128,11 @@ class PipelineWorker(ZenohService):
         health["workers"] = sorted(self.membership.workers)
         health["pid"] = os.getpid()
         health.update(self.goals.health())
-        cost, overhead = self.admission.cost_s, self.admission.overhead_s
+        cost = self.admission.cost_s
         health["admission"] = {
             "admitted": len(self.admission.admitted),
             "capacity": self.admission.capacity,
             "cost_ms": None if cost is None else round(1000.0 * cost, 3),
-            "batch_overhead_ms": None if overhead is None else round(1000.0 * overhead, 3),
         }
         return health
 

@@ -4,7 +4,6 @@ leaving, every robot served again by the other, with no stale command ever appli
 from __future__ import annotations
 
 import json
-import math
 import os
 import signal
 import subprocess
@@ -281,38 +280,37 @@ def test_admission_capacity_follows_the_measured_cost_and_sheds_the_last_admitte
     assert all(admission.admit(r) for r in robots)  # no cost measured yet: all welcome
     assert admission.record_cost(0.010 * 4, 4) == robots[16:]  # 10 ms a tick: 0.16 s / 16
     assert admission.capacity == 16 and not admission.admit("late")
-    for _ in range(400):  # the cost falls to 5 ms: room for 32
+    for _ in range(600):  # the cost falls to 5 ms: room for 32
         admission.record_cost(0.005, 1)
     assert admission.capacity in (31, 32) and admission.admit("late")  # the average, from above
 
 
-def test_admission_counts_a_batchs_fixed_cost_once_not_per_tick():
-    # Batches of 1 to 8 ticks costing 2 ms each plus 1 ms per tick: under load the fixed
-    # part is shared, so the capacity is what the 1 ms marginal cost allows (0.16 s / 1 ms),
-    # where a mean per tick of batches of one (3 ms) would allow a third of it.
+def test_admission_counts_ticks_at_the_batches_they_came_in():
+    # The cost is the batches' time per tick: batches of 4 ticks at 8 ms (a forward pass
+    # shared by 4) cost 2 ms a tick, so one core's 0.16 s of a period holds 80 robots.
     admission = Admission(AdmissionParams(utilisation=0.8, tick_period_s=0.2))
-    for i in range(200):
-        k = 1 + i % 8
-        admission.record_cost(0.002 + 0.001 * k, k)
-    assert admission.cost_s == pytest.approx(0.001, rel=1e-6)
-    assert admission.overhead_s == pytest.approx(0.002, rel=1e-6)
-    assert admission.capacity == 160
-
-
-def test_admission_without_varied_batches_or_a_sane_line_uses_the_mean_per_tick():
-    steady = Admission(AdmissionParams(utilisation=0.8, tick_period_s=0.2))
     for _ in range(50):
-        steady.record_cost(0.004, 1)  # a lone robot: a and b cannot be told apart
-    assert (steady.overhead_s, steady.cost_s) == (0.0, pytest.approx(0.004))
-    assert steady.capacity == 40
-    # Larger batches that came out cheaper per batch than small ones (noise, a cold cache):
-    # no negative line, and never a marginal cost below 40% of the mean per tick.
-    noisy = Admission(AdmissionParams(utilisation=0.8, tick_period_s=0.2))
-    for i in range(100):
-        noisy.record_cost(0.010 if i % 2 else 0.009, 1 if i % 2 else 9)
-    mean_per_tick = (0.010 + 0.009) / (1 + 9)
-    assert noisy.cost_s >= 0.4 * mean_per_tick - 1e-12
-    assert noisy.capacity <= math.floor(0.16 / (0.4 * mean_per_tick))
+        admission.record_cost(0.008, 4)
+    assert admission.cost_s == pytest.approx(0.002) and admission.capacity == 80
+
+
+def test_a_cost_that_wavers_around_the_capacity_does_not_release_robots():
+    admission = Admission(AdmissionParams(utilisation=0.8, tick_period_s=0.2))
+    robots = [f"r{k}" for k in range(40)]
+    admission.record_cost(0.004, 1)  # capacity 40
+    assert all(admission.admit(r) for r in robots)
+    # 2.5% dearer: capacity 39, one robot "too many", within the release margin: kept, but
+    # nobody new is admitted.
+    for _ in range(400):
+        assert admission.record_cost(0.0041, 1) == []
+    assert admission.capacity == 39 and not admission.admit("new")
+    assert admission.admitted == robots
+    # Twice as dear: capacity 20; as the cost climbs, the robots admitted last go first.
+    released = []
+    for _ in range(400):
+        released += admission.record_cost(0.008, 1)
+    assert admission.capacity == 20 and admission.admitted == robots[:20]
+    assert sorted(released) == sorted(robots[20:]) and set(released[:2]) == set(robots[-2:])
 
 
 @pytest.mark.timeout(120)

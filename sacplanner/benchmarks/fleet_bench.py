@@ -259,7 +259,7 @@ def worker_healths(session) -> dict[str, dict[str, Any]]:
 
 def worker_figures(before: dict[str, dict], after: dict[str, dict]) -> list[dict[str, Any]]:
     """What each worker did in the window: ticks planned, their mean batch, and what its
-    admission measured at the end (marginal cost per tick, fixed cost per batch, capacity)."""
+    admission measured at the end (wall time per tick, capacity, robots admitted)."""
     figures = []
     for key in sorted(after):
         now, then = after[key], before.get(key, {})
@@ -272,7 +272,6 @@ def worker_figures(before: dict[str, dict], after: dict[str, dict]) -> list[dict
                 "planned": planned,
                 "mean_batch": round(planned / batches, 2) if batches else None,
                 "cost_ms": admission.get("cost_ms"),
-                "batch_overhead_ms": admission.get("batch_overhead_ms"),
                 "capacity": admission.get("capacity"),
                 "admitted": admission.get("admitted"),
             }
