@@ -263,10 +263,10 @@ def test_sac_plans_every_robot_of_a_batch_in_one_forward_pass(tmp_path):
     meta = net.policy_meta(StateParams(), frame_stack=1, frame_gap=1, dt=0.2)
     torch.save(policy_blob(PolicyNetwork(net), meta, training={}), path)
     planner = make_planner("sac", policy_path=path)
+    # Each call of the policy is one forward pass (its served graph, on the CPU).
     batch_sizes: list[int] = []
-    planner.policy.network.register_forward_hook(
-        lambda _module, args, _out: batch_sizes.append(args[0].shape[0])
-    )
+    act = planner.policy.act
+    planner.policy.act = lambda states: (batch_sizes.append(len(states)), act(states))[1]
     commands = InferenceStage({"sac": planner}, "sac").plan_batch(
         [_pair("r1"), _pair("r2", x=1.0), _pair("r3", x=2.0)]
     )
