@@ -34,6 +34,7 @@ from services.worker import PipelineWorker
 log = logging.getLogger(__name__)
 
 SERVICE_NAMES = ("costmap", "waypoint", "inference")
+WARM_BATCHES = 16  # batch sizes the inference stage acts on once before serving
 
 
 class EdgeSettings(CostmapServiceSettings, WaypointServiceSettings, InferenceServiceSettings):
@@ -68,7 +69,9 @@ def _inference_stage(settings: EdgeSettings, _static_map: OccupancyGrid | None) 
         for name in settings.planner_names()
     }
     stage = InferenceStage(planners, settings.planner)
-    stage.warm_up(settings.max_batch)  # before serving: no tick waits for a first-time cost
+    # Before serving, so no tick waits for a first-time cost: the batch sizes a worker meets
+    # under load (a rarer bigger one pays its ~2 ms once; warming all 64 took seconds).
+    stage.warm_up(min(settings.max_batch, WARM_BATCHES))
     return stage
 
 

@@ -232,7 +232,8 @@ class SACPolicy:
 
     def warm_up(self, max_batch: int) -> None:
         """Act once on every batch size up to ``max_batch``: the first pass of each size
-        builds its kernels (2-6 ms on a 2-core EPYC), which no served tick should wait for."""
+        builds its kernels (1-3 ms more than the next on a 2-core EPYC), which no served
+        tick should wait for."""
         for size in range(1, max_batch + 1):
             self.act(np.zeros((size, *self.obs_shape), np.uint8))
 
