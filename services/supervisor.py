@@ -25,6 +25,8 @@ import time
 from contextlib import ExitStack
 from typing import Any
 
+import cv2
+
 from common.config import ZenohSettings
 from common.grid import load_map
 from common.logs import PROCESS_TEXT_FORMAT, setup_logging
@@ -182,8 +184,11 @@ def _worker_main(settings_json: dict, replicas: int, ready: Any) -> None:
     # SACP_LOG_FORMAT, as serve's; text lines name the worker (its process's name).
     setup_logging(process=settings_json.get("instance"), text_format=PROCESS_TEXT_FORMAT)
     # One worker per core: the policy's forward pass on one thread (read when torch loads,
-    # which is later, with the policy), so N workers do not each spread over N cores.
+    # which is later, with the policy), and OpenCV's costmap and state operations on one
+    # thread (its pool is sized at import, to every core), so N workers do not each spread
+    # over N cores and contend for them.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    cv2.setNumThreads(1)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
