@@ -48,10 +48,11 @@ STATUS_STATES: tuple[str, ...] = get_args(StatusState)
 # How a goal ends: "active" until the edge decides it was reached, aborted or cancelled.
 GoalOutcome = Literal["active", "reached", "aborted", "cancelled"]
 GOAL_OUTCOMES: tuple[str, ...] = get_args(GoalOutcome)
-# The recovery behaviours, in the order the edge tries them on a stuck robot. The first
-# three are motions the robot agent runs itself, shield-checked (robot_agent.recovery); the
-# last two happen at the edge (the costmap's obstacle layer cleared and a new plan; the SP
-# planner instead of SAC for a short stretch).
+# The recovery behaviours (the order the edge tries them in is its own setting,
+# services.goal_outcome.RecoveryParams.order). The first three are motions the robot agent
+# runs itself, shield-checked (robot_agent.recovery); the last two happen at the edge (the
+# costmap's obstacle layer cleared and a new plan; the SP planner instead of SAC for a short
+# stretch).
 RECOVERY_BEHAVIOURS: tuple[str, ...] = (
     "back_off",
     "turn_to_free",

@@ -247,7 +247,7 @@ class RobotAgent:
         self._goal: GoalPose | None = None
         self._operator_goal: GoalPose | None = None  # a goal an operator sent (sacplanner goal)
         self._driver_goal_then: GoalPose | None = None  # the driver's goal when it came
-        self.recovery = RecoveryMotion(s.recovery, s.robot.limits)
+        self.recovery = RecoveryMotion(s.recovery, s.robot.limits, s.robot.footprint)
         self._shield_verdict: ShieldVerdict = "clear"  # the worst since the last scan sent
         self._last_verdict: ShieldVerdict = "clear"  # of the last control tick
         self._result: GoalResult | None = None  # the edge's latest verdict on the goal
