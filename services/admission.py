@@ -11,11 +11,7 @@ the current load: a batch's forward pass has a fixed part, shared by more ticks 
 load grows, so the capacity rises with the robots admitted until the worker spends
 `utilisation` of its time on them, and no further: a worker near 100% busy answers late
 (its queue's tail grows; docs/results.md).
-A fresh worker's first `WARMUP_BATCHES` batches are not counted: they build each robot's
-costmap and first plan and are dearer than any after them, so a capacity taken from them
-would refuse, and shed, robots the worker can serve (a fleet reconnecting to a restarted
-edge all at once). Until `MEASURED_BATCHES` batches after them are measured every robot
-is admitted.
+Until a cost is measured every robot is admitted.
 
 Robots are admitted first come, first served. When the capacity falls clearly below the
 robots admitted (by more than `RELEASE_MARGIN`: the cost rose), the ones admitted last are
@@ -37,8 +33,6 @@ from pydantic import BaseModel, Field
 from common.robot import CONTROL_PERIOD_S
 
 COST_MEMORY_BATCHES = 100.0  # batches the cost remembers (exponential forgetting)
-WARMUP_BATCHES = 50  # a fresh worker's first batches, not counted in the cost
-MEASURED_BATCHES = 50  # batches counted before the cost sets a capacity
 RELEASE_MARGIN = 0.05  # admitted robots are released only beyond capacity * (1 + this)
 
 
@@ -69,7 +63,6 @@ class Admission:
         self._keep = 1.0 - 1.0 / COST_MEMORY_BATCHES
         self._batch_s = 0.0  # recent batches' wall time, exponentially weighted
         self._ticks = 0.0  # and their ticks
-        self._batches = 0  # seen so far, the warm-up's included
 
     @property
     def cost_s(self) -> float | None:
@@ -118,9 +111,6 @@ class Admission:
         if robots <= 0:
             return []
         with self._lock:
-            self._batches += 1
-            if self._batches <= WARMUP_BATCHES:
-                return []
             self._batch_s = self._keep * self._batch_s + seconds
             self._ticks = self._keep * self._ticks + robots
             capacity = self._capacity()
@@ -132,9 +122,7 @@ class Admission:
             return released
 
     def _cost(self) -> float | None:
-        if self._batches < WARMUP_BATCHES + MEASURED_BATCHES or self._ticks <= 0.0:
-            return None
-        return self._batch_s / self._ticks
+        return self._batch_s / self._ticks if self._ticks > 0.0 else None
 
     def _capacity(self) -> int | None:
         p = self.params

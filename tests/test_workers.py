@@ -27,7 +27,7 @@ from common.transport import open_session, open_session_retrying, run_router
 from robot_agent.agent import AgentSettings, RobotAgent
 from sacplanner.cli import main as cli_main
 from sacplanner.commands.health import pipeline_names
-from services.admission import MEASURED_BATCHES, WARMUP_BATCHES, Admission, AdmissionParams
+from services.admission import Admission, AdmissionParams
 from services.base import host_chunk
 from services.costmap.stage import CostmapStage
 from services.edge import SERVICE_NAMES, EdgeSettings, make_stages
@@ -274,62 +274,41 @@ def test_admission_is_first_come_first_served_up_to_a_fixed_capacity():
     assert admission.would_admit("d") and admission.admitted == ["c"]
 
 
-MEASURED_AFTER = WARMUP_BATCHES + MEASURED_BATCHES  # batches before a capacity is set
-
-
-def _measured(admission: Admission, seconds: float, robots: int, batches: int) -> list[str]:
-    """Record `batches` batches of `robots` ticks at `seconds` each; the robots released."""
-    released: list[str] = []
-    for _ in range(batches):
-        released += admission.record_cost(seconds, robots)
-    return released
-
-
 def test_admission_capacity_follows_the_measured_cost_and_sheds_the_last_admitted():
     admission = Admission(AdmissionParams(utilisation=0.8, tick_period_s=0.2))
     robots = [f"r{k}" for k in range(20)]
     assert all(admission.admit(r) for r in robots)  # no cost measured yet: all welcome
-    released = _measured(admission, 0.010 * 4, 4, MEASURED_AFTER)  # 10 ms a tick
-    assert admission.capacity == 16 and released == robots[16:]  # 0.16 s / 10 ms
-    assert not admission.admit("late")
-    _measured(admission, 0.005, 1, 600)  # the cost falls to 5 ms: room for 32
+    assert admission.record_cost(0.010 * 4, 4) == robots[16:]  # 10 ms a tick: 0.16 s / 16
+    assert admission.capacity == 16 and not admission.admit("late")
+    for _ in range(600):  # the cost falls to 5 ms: room for 32
+        admission.record_cost(0.005, 1)
     assert admission.capacity in (31, 32) and admission.admit("late")  # the average, from above
-
-
-def test_a_fresh_workers_dear_first_ticks_neither_refuse_nor_shed_robots():
-    # The first ticks of a fresh worker build every robot's costmap and first plan: ten
-    # times the cost of the ones after. They are not counted, and until the cost is
-    # measured every robot is admitted and none is released.
-    admission = Admission(AdmissionParams(utilisation=0.8, tick_period_s=0.2))
-    robots = [f"r{k}" for k in range(40)]
-    assert all(admission.admit(r) for r in robots[:20])
-    assert _measured(admission, 0.030, 1, 20) == [] and admission.capacity is None
-    assert all(admission.admit(r) for r in robots[20:])
-    assert _measured(admission, 0.003, 1, MEASURED_AFTER) == []  # 3 ms: room for 53
-    assert admission.admitted == robots and admission.capacity >= 40
 
 
 def test_admission_counts_ticks_at_the_batches_they_came_in():
     # The cost is the batches' time per tick: batches of 4 ticks at 8 ms (a forward pass
     # shared by 4) cost 2 ms a tick, so one core's 0.16 s of a period holds 80 robots.
     admission = Admission(AdmissionParams(utilisation=0.8, tick_period_s=0.2))
-    _measured(admission, 0.008, 4, MEASURED_AFTER)
+    for _ in range(50):
+        admission.record_cost(0.008, 4)
     assert admission.cost_s == pytest.approx(0.002) and admission.capacity == 80
 
 
 def test_a_cost_that_wavers_around_the_capacity_does_not_release_robots():
     admission = Admission(AdmissionParams(utilisation=0.8, tick_period_s=0.2))
     robots = [f"r{k}" for k in range(40)]
+    admission.record_cost(0.004, 1)  # capacity 40
     assert all(admission.admit(r) for r in robots)
-    _measured(admission, 0.004, 1, MEASURED_AFTER)  # capacity 40
-    assert admission.capacity == 40 and admission.admitted == robots
     # 2.5% dearer: capacity 39, one robot "too many", within the release margin: kept, but
     # nobody new is admitted.
-    assert _measured(admission, 0.0041, 1, 400) == []
+    for _ in range(400):
+        assert admission.record_cost(0.0041, 1) == []
     assert admission.capacity == 39 and not admission.admit("new")
     assert admission.admitted == robots
     # Twice as dear: capacity 20; as the cost climbs, the robots admitted last go first.
-    released = _measured(admission, 0.008, 1, 400)
+    released = []
+    for _ in range(400):
+        released += admission.record_cost(0.008, 1)
     assert admission.capacity == 20 and admission.admitted == robots[:20]
     assert sorted(released) == sorted(robots[20:]) and set(released[:2]) == set(robots[-2:])
 
