@@ -10,8 +10,8 @@ the recent batches (`COST_MEMORY_BATCHES`, exponentially forgotten). That is the
 the current load: a batch's forward pass has a fixed part, shared by more ticks as the
 load grows, so the capacity rises with the robots admitted until the worker spends
 `utilisation` of its time on them, and no further: a worker near 100% busy answers late
-(its queue's tail grows; docs/results.md).
-Until a cost is measured every robot is admitted.
+(its queue's tail grows; docs/results.md). Until a cost is measured every robot is
+admitted.
 
 Robots are admitted first come, first served. When the capacity falls clearly below the
 robots admitted (by more than `RELEASE_MARGIN`: the cost rose), the ones admitted last are

@@ -68,11 +68,7 @@ def _inference_stage(settings: EdgeSettings, _static_map: OccupancyGrid | None) 
         name: make_planner(name, settings.policy_path, settings.robot)
         for name in settings.planner_names()
     }
-    stage = InferenceStage(planners, settings.planner)
-    # Before serving, so no tick waits for a first-time cost: the batch sizes a worker meets
-    # under load (a rarer bigger one pays its ~2 ms once; warming all 64 took seconds).
-    stage.warm_up(min(settings.max_batch, WARM_BATCHES))
-    return stage
+    return InferenceStage(planners, settings.planner)
 
 
 _STAGE_FACTORIES: dict[str, Callable[[EdgeSettings, OccupancyGrid | None], Any]] = {
@@ -123,6 +119,14 @@ def close_services(services: Sequence[ZenohService]) -> None:
         service.close()
 
 
+def warm_up(stages: dict[str, Any], settings: EdgeSettings) -> None:
+    """Pay the inference stage's first-time costs before serving, so no tick waits for them:
+    the batch sizes a worker meets under load (a rarer bigger one pays its ~2 ms once;
+    warming all 64 took seconds at every start)."""
+    if "inference" in stages:
+        stages["inference"].warm_up(min(settings.max_batch, WARM_BATCHES))
+
+
 def freeze_startup_heap() -> None:
     """Put what the process loaded before serving (torch, the policy, the maps: it lives as
     long as the process) out of the garbage collector's reach, so its full collections scan
@@ -144,6 +148,7 @@ def run_edge(
     `freeze_heap`: `freeze_startup_heap` once serving (a process of its own)."""
     names = selected_services(only)
     stages = make_stages(settings, names)
+    warm_up(stages, settings)
     with metrics_endpoint(settings.metrics), open_session(settings.zenoh) as session:
         services = start_services(session, settings, stages)
         if freeze_heap:
@@ -172,6 +177,7 @@ def run_worker(
     """Serve as one pipeline worker until `stop` is set; `ready` (an Event) once serving.
     `freeze_heap`: `freeze_startup_heap` once serving (a process of its own)."""
     stages = make_stages(settings, SERVICE_NAMES)  # before the session: bad settings fail first
+    warm_up(stages, settings)
     with metrics_endpoint(settings.metrics), open_session(settings.zenoh) as session:
         worker = PipelineWorker(
             session, stages["costmap"], stages["waypoint"], stages["inference"], settings, replicas

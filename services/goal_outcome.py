@@ -181,9 +181,9 @@ class GoalSupervisor:
         self._robots: dict[str, _Followed] = {}
         self._cancelled: dict[str, int] = {}  # robot -> goal id cancelled before its first tick
         self.counters: Counter[str] = Counter()
-        # robot -> (goal id, whether that goal lies in an obstacle of the static map), asked
-        # by review_goal while a goal awaits its first plan.
-        self.map_blocked: dict[str, tuple[int, bool]] = {}
+        # robot -> (goal id, whether that goal lies in an obstacle of the static map): asked
+        # once per goal, while it awaits its first plan (blocked_by_map).
+        self._map_blocked: dict[str, tuple[int, bool]] = {}
         # Cancels come on a subscriber's thread, ticks on the pipeline's; nothing is called
         # out while it is held but the stages' clear and replan, which take no lock of ours.
         self._lock = threading.Lock()
@@ -208,7 +208,7 @@ class GoalSupervisor:
         with self._lock:
             self._robots.pop(robot_id, None)
             self._cancelled.pop(robot_id, None)
-            self.map_blocked.pop(robot_id, None)
+            self._map_blocked.pop(robot_id, None)
 
     def awaits_first_plan(self, robot_id: str, goal_id: int) -> bool:
         """Whether this goal is new or active and has never had a plan."""
@@ -217,6 +217,18 @@ class GoalSupervisor:
             if followed is None or followed.goal_id != goal_id:
                 return True
             return followed.outcome == "active" and not followed.planned
+
+    def blocked_by_map(self, robot_id: str, goal_id: int, check: Callable[[], bool]) -> bool:
+        """Whether this goal lies in an obstacle of the static map: `check()` answers, once
+        per goal (it may search the map), the answer is kept for the goal's next ticks."""
+        with self._lock:
+            known = self._map_blocked.get(robot_id)
+        if known is not None and known[0] == goal_id:
+            return known[1]
+        blocked = check()  # outside the lock: it plans
+        with self._lock:
+            self._map_blocked[robot_id] = (goal_id, blocked)
+        return blocked
 
     def history(self, robot_id: str) -> list[str]:
         """The recoveries started for this robot's current goal, in order."""
@@ -429,13 +441,10 @@ def review_goal(
     (a services.waypoint.stage.WaypointStage)."""
     plan = waypoint_stage.plan_of(waypoint.robot_id)
     status = plan.status if plan else None
-    if status == "goal_blocked" and goals.awaits_first_plan(waypoint.robot_id, waypoint.goal_id):
-        robot_id, goal_id = waypoint.robot_id, waypoint.goal_id
-        known = goals.map_blocked.get(robot_id)
-        if known is None or known[0] != goal_id:  # planned once per goal: it may search the map
-            known = (goal_id, _blocked_by_the_map(waypoint_stage, waypoint, position))
-            goals.map_blocked[robot_id] = known
-        if not known[1]:
+    robot_id, goal_id = waypoint.robot_id, waypoint.goal_id
+    if status == "goal_blocked" and goals.awaits_first_plan(robot_id, goal_id):
+        check = lambda: _blocked_by_the_map(waypoint_stage, waypoint, position)  # noqa: E731
+        if not goals.blocked_by_map(robot_id, goal_id, check):
             status = GOAL_BLOCKED_NOW
     return goals.review(waypoint, position, shield, status, planner)
 

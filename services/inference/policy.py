@@ -241,7 +241,7 @@ class SACPolicy:
         """The network on the CPU as a frozen TorchScript graph optimised for inference
         (convolutions fused with their ReLU, weights packed once for oneDNN): half the time
         of the eager modules for a fleet's batch, the same actions to within float rounding
-        (1e-7; tests/test_policy.py). Elsewhere, or with autocast convolutions, the modules.
+        (1e-7; tests/test_shipped_model.py). Elsewhere, or with autocast convolutions, the modules.
         Built at the first call; each new batch size pays a few ms once (its kernels)."""
         if self.device.type != "cpu" or self.network.encoder.conv_dtype is not None:
             return self.network(x)
