@@ -316,6 +316,11 @@ class Waypoint(Header):
     goal_id: Seq
     goal_reached: bool
     plan_ok: bool
+    planning: bool = Field(
+        default=False,
+        description="the goal's first plan is being made (plan_ok false until it comes, about "
+        "a tick): the local planner answers with a zero command, `stop:planning`",
+    )
     recovery: Name | None = Field(
         default=None,
         description="the recovery running for this robot: the local planner answers a "

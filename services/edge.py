@@ -12,6 +12,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Sequence
+from contextlib import ExitStack
 from typing import Any
 
 import zenoh
@@ -27,6 +28,7 @@ from services.costmap.stage import CostmapStage
 from services.inference.registry import make_planner
 from services.inference.service import InferenceService, InferenceServiceSettings
 from services.inference.stage import InferenceStage
+from services.waypoint.background import BackgroundPlanner
 from services.waypoint.service import WaypointService, WaypointServiceSettings
 from services.waypoint.stage import WaypointStage
 from services.worker import PipelineWorker
@@ -51,6 +53,13 @@ class EdgeSettings(CostmapServiceSettings, WaypointServiceSettings, InferenceSer
         "busy, for up to this long after it started a batch, before one forward pass plans "
         "them all, ms: under load the policy's fixed cost per pass is shared; with nothing "
         "pending a tick is planned at once (0: plan what was ready at the start).",
+    )
+    background_planning: bool = Field(
+        True,
+        description="A pipeline worker makes global plans in a planner process of its own, "
+        "at a lower CPU priority, so a plan (5-10 ms on a local window, far more on a large "
+        "static map) never holds up the other robots' ticks; a robot with a new goal holds "
+        "still for about a tick (`stop:planning`). False: plans are made in the tick.",
     )
 
 
@@ -178,20 +187,29 @@ def run_worker(
     `freeze_heap`: `freeze_startup_heap` once serving (a process of its own)."""
     stages = make_stages(settings, SERVICE_NAMES)  # before the session: bad settings fail first
     warm_up(stages, settings)
-    with metrics_endpoint(settings.metrics), open_session(settings.zenoh) as session:
+    with ExitStack() as stack:
+        if settings.background_planning:
+            stack.callback(plan_in_background(stages["waypoint"]).close)
+        stack.enter_context(metrics_endpoint(settings.metrics))
+        session = stack.enter_context(open_session(settings.zenoh))
         worker = PipelineWorker(
             session, stages["costmap"], stages["waypoint"], stages["inference"], settings, replicas
         ).start()
+        stack.callback(worker.close)
         if freeze_heap:
             freeze_startup_heap()
-        try:
-            log.info(
-                "worker %s serving on %s",
-                settings.instance,
-                settings.zenoh.connect or settings.zenoh.listen,
-            )
-            if ready is not None:
-                ready.set()
-            (stop or threading.Event()).wait()
-        finally:
-            worker.close()
+        log.info(
+            "worker %s serving on %s",
+            settings.instance,
+            settings.zenoh.connect or settings.zenoh.listen,
+        )
+        if ready is not None:
+            ready.set()
+        (stop or threading.Event()).wait()
+
+
+def plan_in_background(waypoint: WaypointStage) -> BackgroundPlanner:
+    """Give the stage a planner process of its own (EdgeSettings.background_planning)."""
+    planner = BackgroundPlanner(waypoint.planner.static_map, waypoint.planner.params)
+    waypoint.plan_in_background(planner)
+    return planner

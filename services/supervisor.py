@@ -104,9 +104,9 @@ def serve_workers(
         slots = [
             _WorkerSlot(context, worker_settings(settings, k), replicas) for k in range(workers)
         ]
+        stack.callback(lambda: [slot.stop() for slot in slots])
         for slot in slots:
             slot.start()
-        stack.callback(lambda: [slot.stop() for slot in slots])
         if not all(slot.wait_ready(READY_TIMEOUT_S) for slot in slots):
             raise WorkerStartError("a worker did not start serving; see its log above")
         log.info("%d workers serving, %d replica(s) per robot", workers, replicas)
@@ -132,7 +132,9 @@ class _WorkerSlot:
             target=_worker_main,
             args=(self.settings.model_dump(mode="json"), self.replicas, self.ready),
             name=self.settings.instance,
-            daemon=True,
+            # Not daemonic, because a worker starts a planner process of its own (daemonic
+            # processes may have none); `serve_workers` stops every worker on its way out.
+            daemon=False,
         )
         self.process.start()
 

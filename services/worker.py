@@ -128,6 +128,9 @@ class PipelineWorker(ZenohService):
         health["workers"] = sorted(self.membership.workers)
         health["pid"] = os.getpid()
         health.update(self.goals.health())
+        background = self.waypoint_stage.background
+        if background is not None:  # the planner process (services.waypoint.background)
+            health["planner"] = background.health()
         cost = self.admission.cost_s
         health["admission"] = {
             "admitted": len(self.admission.admitted),
@@ -266,6 +269,9 @@ class PipelineWorker(ZenohService):
         waypoint = self.waypoint_stage.update(costmap, goal)
         if waypoint is None:
             self.counters.count("no_goal")
+            return
+        if waypoint.planning:  # the goal's first plan is on its way: nothing to review yet
+            pairs.append((costmap, waypoint))
             return
         planner = self.inference_stage.planner_of(robot_id)
         waypoint, result = review_goal(

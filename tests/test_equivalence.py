@@ -106,6 +106,9 @@ def edge(request) -> Iterator[tuple[str, int]]:
         planner="sp",
         extra_planners=["sac"],
         pair_deadline_ms=60_000.0,  # a slow first forward pass must not drop tick 0
+        # Planned in the tick, as in process: with a planner process the first ticks of a
+        # goal are answered `stop:planning` (tests/test_background_planning.py).
+        background_planning=False,
     )
     serving = edge_in_thread if request.param == "services" else worker_in_thread
     with serving(settings, wait_s=WAIT_S):

@@ -25,7 +25,7 @@ from robot_agent.latency_guard import LatencyGuard, LatencyGuardSettings
 from robot_agent.watchdog import LatencyWatchdog
 from services.costmap.stage import CostmapStage
 from services.edge import EdgeSettings
-from services.inference.stage import STOP_GOAL_REACHED
+from services.inference.stage import STOP_GOAL_REACHED, STOP_PLANNING
 from services.latency_compensation import MAX_HORIZON_S, compensate, predict_pose
 
 LIMITS = DriveLimits()
@@ -144,7 +144,8 @@ def test_compensation_moves_only_the_robots_pose_and_never_beyond_its_horizon():
 
 def _first_answer(endpoint: str, topic: Topic, kind: type, goal: Goal | None = None):
     """Robot r1 (alive, 0.5 m/s at the origin, reporting a 0.3 s round trip) ticks at the
-    edge on `endpoint` until it answers on `topic`; the first answer."""
+    edge on `endpoint` until it answers on `topic`; the first answer (once planned: not a
+    `stop:planning` command, while the worker's planner process makes the goal's plan)."""
     answers: queue.Queue = queue.Queue()
     with open_session_retrying(ZenohSettings(listen=[], connect=[endpoint]), timeout_s=5) as s:
         token = s.liveliness().declare_token(keys.robot_alive_key("r1"))  # kept: r1 is alive
@@ -161,9 +162,10 @@ def _first_answer(endpoint: str, topic: Topic, kind: type, goal: Goal | None = N
             s.put(keys.robot_key("r1", Topic.SCAN), encode(_scan(seq, 0.2 * seq)))
             try:
                 answer = answers.get(timeout=0.2)
-                break
             except queue.Empty:
                 continue
+            if getattr(answer, "planner", None) != STOP_PLANNING:  # the plan is being made
+                break
         else:
             answer = None
         token.undeclare()

@@ -4,11 +4,12 @@ Each robot drives with the planner it chose (the stage's default until it choose
 of pairs is grouped by planner and each planner's ``plan_batch`` runs once, so the SAC policy
 does one forward pass for every robot that uses it.
 
-A robot whose goal is reached or ended, or whose global plan failed, gets a zero command
-without consulting any planner; its ``planner`` field says why (``STOP_GOAL_REACHED``,
-``STOP_NO_PLAN``, ``stop:aborted``, ``stop:cancelled``) so the robot agent and operators can
-tell a stop from a planned halt. A robot running a robot-side recovery gets the zero command
-``recovery:<name>`` (the robot drives the motion), one on ``sp_handoff`` is planned by SP.
+A robot whose goal is reached or ended, or whose global plan failed or is still being made,
+gets a zero command without consulting any planner; its ``planner`` field says why
+(``STOP_GOAL_REACHED``, ``STOP_NO_PLAN``, ``STOP_PLANNING``, ``stop:aborted``,
+``stop:cancelled``) so the robot agent and operators can tell a stop from a planned halt.
+A robot running a robot-side recovery gets the zero command ``recovery:<name>`` (the robot
+drives the motion), one on ``sp_handoff`` is planned by SP.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ log = logging.getLogger(__name__)
 STAGE_NAME = "inference"
 STOP_GOAL_REACHED = "stop:goal_reached"
 STOP_NO_PLAN = "stop:no_plan"
+STOP_PLANNING = "stop:planning"  # the goal's first plan is on its way: hold still
 SP_HANDOFF = ("sp_handoff", "sp")  # the recovery, and the planner it hands the robot to
 
 Pair = tuple[Costmap, Waypoint]
@@ -69,6 +71,8 @@ def stop_reason(waypoint: Waypoint) -> str | None:
         return STOP_GOAL_REACHED
     if waypoint.recovery in ROBOT_RECOVERIES:
         return RECOVERY_PLANNER_PREFIX + waypoint.recovery
+    if waypoint.planning:
+        return STOP_PLANNING
     if not waypoint.plan_ok:
         return STOP_NO_PLAN
     return None

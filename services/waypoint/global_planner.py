@@ -31,7 +31,13 @@ from common.grid import OCCUPIED_THRESHOLD, OccupancyGrid
 from common.gridpath import navfn_costs, shortest_path
 
 PlanStatus = Literal[
-    "ok", "no_path", "goal_blocked", "start_blocked", "start_outside_map", "goal_outside_map"
+    "ok",
+    "planning",  # the first plan of a goal, being made in the background (not by `plan`)
+    "no_path",
+    "goal_blocked",
+    "start_blocked",
+    "start_outside_map",
+    "goal_outside_map",
 ]
 
 
@@ -76,7 +82,9 @@ class GlobalPlannerParams(BaseModel):
 class GlobalPlan:
     status: PlanStatus
     points: np.ndarray  # (N, 2) world x, y from start to goal; empty unless status is "ok"
-    costmap: CostmapGrid  # the global costmap the plan was made on
+    # The global costmap the plan was made on; None from the planner process (the map stays
+    # there: services.waypoint.background).
+    costmap: CostmapGrid | None
     start_cell: tuple[int, int] | None = None  # (row, col) the search started from
     goal_cell: tuple[int, int] | None = None  # (row, col) the path ends in
 

@@ -8,6 +8,11 @@ every listed waypoint was blocked by obstacles seen since planning.
 
 When there is no usable plan the message has ``plan_ok`` false and its waypoint is the robot's
 own position, so a local planner that heads for it holds still.
+
+With a ``BackgroundPlanner`` (``plan_in_background``; a pipeline worker's) the searches run
+in a planner process instead of in the caller's thread: a robot with a new goal gets
+``planning`` messages (no plan yet, hold still) until its plan arrives, and a robot being
+replanned keeps its current plan until the new one replaces it.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ from pydantic import BaseModel, Field
 from common.costmap import CostmapGrid
 from common.grid import OccupancyGrid
 from common.messages import MAX_PATH_POINTS, Costmap, Goal, TraceEntry, Waypoint
+from services.waypoint.background import BackgroundPlanner
 from services.waypoint.generator import WaypointChoice, WaypointGenerator, WaypointParams
 from services.waypoint.global_planner import GlobalPlan, GlobalPlanner, GlobalPlannerParams
 
@@ -58,6 +64,12 @@ class _Navigation:
     generator: WaypointGenerator
     stale_ticks: int = 0
     replan_requested: bool = False
+    pending: int | None = None  # the background request whose answer replaces `plan`
+
+
+def _planning() -> GlobalPlan:
+    """The plan of a goal whose first plan is being made in the background."""
+    return GlobalPlan("planning", np.zeros((0, 2)), None)
 
 
 class WaypointStage:
@@ -73,12 +85,25 @@ class WaypointStage:
         self.planner = GlobalPlanner(static_map, self.params.planner)
         self._clock = clock  # the stage's own clock, for trace entries
         self._robots: dict[str, _Navigation] = {}
+        self._background: BackgroundPlanner | None = None
+
+    def plan_in_background(self, planner: BackgroundPlanner) -> None:
+        """Make every plan from now on in `planner`'s process (module docstring)."""
+        self._background = planner
+
+    @property
+    def background(self) -> BackgroundPlanner | None:
+        return self._background
 
     def set_goal(self, goal: Goal, costmap: CostmapGrid, x: float, y: float) -> GlobalPlan:
-        """Plan from (x, y) to a goal for ``goal.robot_id``, replacing its current plan."""
-        nav = _Navigation(goal, self._plan(goal, costmap, x, y), self._generator())
-        if nav.plan.ok:
-            nav.generator.set_path(nav.plan.points)
+        """Plan from (x, y) to a goal for ``goal.robot_id``, replacing its current plan
+        (in the background: ask for it; the plan is "planning" until it comes)."""
+        if self._background is None:
+            nav = _Navigation(goal, self._plan(goal, costmap, x, y), self._generator())
+            self._follow(nav, nav.plan)
+        else:
+            nav = _Navigation(goal, _planning(), self._generator())
+            self._ask(nav, costmap, x, y)
         self._robots[goal.robot_id] = nav
         return nav.plan
 
@@ -90,6 +115,8 @@ class WaypointStage:
     def forget(self, robot_id: str) -> None:
         """Drop a robot's goal and plan (robot gone, or goal cancelled)."""
         self._robots.pop(robot_id, None)
+        if self._background is not None:
+            self._background.forget(robot_id)
 
     def plan_of(self, robot_id: str) -> GlobalPlan | None:
         nav = self._robots.get(robot_id)
@@ -107,15 +134,43 @@ class WaypointStage:
             self.set_goal(goal, grid, x, y)
         elif nav is None:
             return None
-        elif nav.replan_requested or self._is_stale(nav):
-            self.set_goal(nav.goal, grid, x, y)
+        elif nav.pending is None and (nav.replan_requested or self._is_stale(nav)):
+            self._replan(nav, grid, x, y)
         nav = self._robots[costmap.robot_id]
+        self._take_answer(nav)
         choice = nav.generator.update(x, y, grid) if nav.plan.ok else None
         self._count_stale(nav, choice)
         return self._message(costmap, nav, choice, t_in)
 
     def _plan(self, goal: Goal, costmap: CostmapGrid, x: float, y: float) -> GlobalPlan:
         return self.planner.plan((x, y), (goal.x, goal.y), costmap)
+
+    def _replan(self, nav: _Navigation, costmap: CostmapGrid, x: float, y: float) -> None:
+        if self._background is None:
+            self.set_goal(nav.goal, costmap, x, y)
+        else:  # the current plan stays until the new one comes
+            nav.replan_requested = False
+            self._ask(nav, costmap, x, y)
+
+    def _ask(self, nav: _Navigation, costmap: CostmapGrid, x: float, y: float) -> None:
+        goal = nav.goal
+        nav.pending = self._background.submit(goal.robot_id, (x, y), (goal.x, goal.y), costmap)
+
+    def _take_answer(self, nav: _Navigation) -> None:
+        """Follow the background planner's answer once it has come."""
+        if nav.pending is None:
+            return
+        plan = self._background.take(nav.goal.robot_id, nav.pending)
+        if plan is not None:
+            nav.pending, nav.stale_ticks = None, 0
+            nav.generator = self._generator()
+            self._follow(nav, plan)
+
+    @staticmethod
+    def _follow(nav: _Navigation, plan: GlobalPlan) -> None:
+        nav.plan = plan
+        if plan.ok:
+            nav.generator.set_path(plan.points)
 
     def _generator(self) -> WaypointGenerator:
         return WaypointGenerator(self.params.waypoints)
@@ -155,4 +210,5 @@ class WaypointStage:
             goal_id=nav.goal.goal_id,
             goal_reached=reached,
             plan_ok=nav.plan.ok,
+            planning=nav.plan.status == "planning",
         )
