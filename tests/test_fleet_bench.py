@@ -25,6 +25,7 @@ from common.transport import open_session_retrying, wait_until
 from robot_agent.agent import AgentSettings, RobotAgent
 from sacplanner.benchmarks.fleet_bench import (
     EXTRA_SIZE_KEYS,
+    NOT_PLANNED,
     REQUIRED_SIZE_KEYS,
     TOP_KEYS,
     PinnedEdge,
@@ -251,6 +252,9 @@ def test_the_bench_writes_exactly_its_keys_and_measures_its_own_cpu(tmp_path):
         sent = size["robots"] * size["rate_hz"] * 2.0
         assert 0.5 * sent <= worker["planned"] <= sent + 2 * size["robots"]
         assert worker["mean_batch"] >= 1.0 and worker["cost_ms"] > 0
+        # Of the ticks it did not plan, by reason: none refused within capacity.
+        assert set(worker["not_planned"]) == set(NOT_PLANNED)
+        assert worker["not_planned"]["refused"] == 0 and worker["not_planned"]["released"] == 0
     assert figures["floor_p50_ms"] > 0
     passing = [size["robots"] for size in figures["sizes"] if passes(size)]
     by_size = {size["robots"]: size for size in figures["sizes"]}

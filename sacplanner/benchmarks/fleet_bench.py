@@ -257,9 +257,15 @@ def worker_healths(session) -> dict[str, dict[str, Any]]:
     return {key: h for key, h in answers.items() if h.get("service") == WORKER_SERVICE}
 
 
+# A worker's counts of the ticks it did not plan (services.worker), shown per window: where
+# the unanswered ticks of a fleet went.
+NOT_PLANNED = ("dropped_stale", "dropped_late", "unpaired", "refused", "released")
+
+
 def worker_figures(before: dict[str, dict], after: dict[str, dict]) -> list[dict[str, Any]]:
-    """What each worker did in the window: ticks planned, their mean batch, and what its
-    admission measured at the end (wall time per tick, capacity, robots admitted)."""
+    """What each worker did in the window: ticks planned, their mean batch, the ticks it did
+    not plan by reason (`NOT_PLANNED`), and what its admission measured at the end (wall
+    time per tick, capacity, robots admitted)."""
     figures = []
     for key in sorted(after):
         now, then = after[key], before.get(key, {})
@@ -271,6 +277,9 @@ def worker_figures(before: dict[str, dict], after: dict[str, dict]) -> list[dict
                 "instance": now.get("instance"),
                 "planned": planned,
                 "mean_batch": round(planned / batches, 2) if batches else None,
+                "not_planned": {
+                    reason: now.get(reason, 0) - then.get(reason, 0) for reason in NOT_PLANNED
+                },
                 "cost_ms": admission.get("cost_ms"),
                 "capacity": admission.get("capacity"),
                 "admitted": admission.get("admitted"),
