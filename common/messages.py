@@ -22,6 +22,7 @@ from pydantic import (
     ValidationInfo,
     WithJsonSchema,
     field_validator,
+    model_serializer,
 )
 
 from common.keys import ROBOT_ID_PATTERN
@@ -49,20 +50,22 @@ STATUS_STATES: tuple[str, ...] = get_args(StatusState)
 GoalOutcome = Literal["active", "reached", "aborted", "cancelled"]
 GOAL_OUTCOMES: tuple[str, ...] = get_args(GoalOutcome)
 # The recovery behaviours (the order the edge tries them in is its own setting,
-# services.goal_outcome.RecoveryParams.order). The first three are motions the robot agent
-# runs itself, shield-checked (robot_agent.recovery); the last two happen at the edge (the
+# services.goal_outcome.RecoveryParams). The robot-side ones are motions the robot agent
+# runs itself, shield-checked (robot_agent.recovery); the other two happen at the edge (the
 # costmap's obstacle layer cleared and a new plan; the SP planner instead of SAC for a short
 # stretch).
 RECOVERY_BEHAVIOURS: tuple[str, ...] = (
     "back_off",
     "turn_to_free",
+    "turn_to_path",
     "wait",
     "clear_and_replan",
     "sp_handoff",
 )
 # The robot-side ones: while the edge runs one, each tick's command is a zero command whose
-# `planner` is RECOVERY_PLANNER_PREFIX + name, and the robot drives the motion instead.
-ROBOT_RECOVERIES: tuple[str, ...] = RECOVERY_BEHAVIOURS[:3]
+# `planner` is RECOVERY_PLANNER_PREFIX + name, with the plan's direction (plan_bearing), and
+# the robot drives the motion instead.
+ROBOT_RECOVERIES: tuple[str, ...] = ("back_off", "turn_to_free", "turn_to_path", "wait")
 RECOVERY_PLANNER_PREFIX = "recovery:"
 # The shield's verdict on the commands a robot applied during one tick.
 ShieldVerdict = Literal["clear", "shield_slow", "shield_stop"]
@@ -338,6 +341,21 @@ class VelocityCommand(Header):
     w: float = Field(description="angular velocity, rad/s")
     planner: Name
     lost_sight: bool = False
+    plan_bearing: Yaw | None = Field(
+        default=None,
+        description="on a robot-side recovery's command: the direction the global plan leads "
+        "on, rad from the robot's heading at the scan answered (turn_to_path turns that way); "
+        "None: no plan, or not a recovery",
+    )
+
+    @model_serializer(mode="wrap")
+    def _without_absent_bearing(self, handler):
+        """No `plan_bearing` key when there is none: every other command is encoded as before
+        the field, so a robot whose decoder predates it still accepts them."""
+        data = handler(self)
+        if data.get("plan_bearing") is None:
+            data.pop("plan_bearing", None)
+        return data
 
 
 class Refusal(Sequenced):

@@ -581,7 +581,8 @@ class RobotAgent:
             return self.settings.robot.limits.ramp(odom.v, odom.w, 0.0, 0.0, self._control_period)
         if watchdog_state == "driving" and cmd.planner.startswith(RECOVERY_PLANNER_PREFIX):
             name = cmd.planner.removeprefix(RECOVERY_PLANNER_PREFIX)
-            return self.recovery.command(name, pose, self._last_verdict == "shield_stop")
+            refused = self._last_verdict == "shield_stop"
+            return self.recovery.command(name, pose, refused, cmd.plan_bearing)
         self.recovery.stop()
         self.recovery.record(pose)
         return v, w

@@ -13,11 +13,17 @@ rate) and its raw scan.
   nearest scan return is farthest (capped at ``free_range_m``), the heading sector left
   out (it is what the robot is stuck facing); the shorter way round, or, once the shield
   refuses that (a corner would sweep into something), the other way.
+- ``turn_to_path``: turn towards the direction the edge's plan leads on (each command's
+  ``plan_bearing``), the shorter way round; where neither the turn on the spot nor a creep
+  gets through, the other way round if that turns on the spot, else a shunt of a few cm
+  forward or back along the heading to where the turn does (a several-point turn). Facing
+  the plan it drives on along it, slowly, and the edge hands the robot back to its planner
+  once it has moved clear. Without a plan_bearing it is ``turn_to_free``.
 - ``wait``: stand still, for a moving obstacle to go by.
 
 Each motion is bounded: by its distance or angle here, and by the edge's time for it.
 
-Both motions ask only for commands the shield will let through: each tick's candidates are
+The motions ask only for commands the shield will let through: each tick's candidates are
 checked against the newest scan by a shield of the robot's own geometry
 (``robot_agent.shield.SafetyShield``, the agent's real shield still filtering what comes
 out). A robot wedged at a tight turn, its corners a few cm from the walls, cannot turn on
@@ -58,6 +64,16 @@ class RecoveryMotionParams(BaseModel):
     trail_spacing_m: float = Field(0.05, gt=0, description="Between kept poses, m.")
     sectors: int = Field(12, ge=4, description="Directions compared for turn_to_free.")
     free_range_m: float = Field(2.0, gt=0, description="Free space counted up to, m.")
+    shunt_m: float = Field(
+        0.15,
+        gt=0,
+        description="Farthest a turn towards the plan shunts forward or back from where it "
+        "started, m, to find room for the turn.",
+    )
+    shunt_speed: float = Field(0.1, gt=0, description="Speed of those shunts, m/s.")
+    drive_on_speed: float = Field(
+        0.15, ge=0, description="Speed on along the plan once facing it, m/s (0: stand)."
+    )
 
 
 class PoseTrail:
@@ -103,6 +119,9 @@ class RecoveryMotion:
         self._target: tuple[float, float] | float | None = None  # back-off point or heading
         self._start: Pose | None = None
         self._turn_sign = 0.0  # 0: the shorter way; +1 / -1 once the other way was taken
+        self._towards_plan = False  # turning to the plan's direction, not the freest sector
+        self._shunt_direction = 1.0  # +1 forward, -1 back: the way the last shunt went
+        self._bearing: float | None = None  # the plan_bearing the target was set from
         self._points: np.ndarray | None = None  # latest scan, robot frame at `_scan_pose`
         self._scan_pose: Pose | None = None
 
@@ -123,14 +142,26 @@ class RecoveryMotion:
         """The recovery is over (the edge plans again): the next one starts afresh."""
         self.running = None
 
-    def command(self, name: str, pose: Pose, refused: bool = False) -> tuple[float, float]:
+    def command(
+        self, name: str, pose: Pose, refused: bool = False, plan_bearing: float | None = None
+    ) -> tuple[float, float]:
         """(v, w) for this tick of recovery `name` (started on its first call); `refused`:
-        the shield refused the previous tick's command."""
+        the shield refused the previous tick's command; `plan_bearing`: the direction the
+        edge's plan leads on, rad from the heading at the scan its command answered
+        (VelocityCommand.plan_bearing; None: the edge sent none), taken from `pose` at the
+        first call that brings it."""
         if name != self.running:
             self._begin(name, pose)
         if name == "back_off":
             return self._back_off(pose)
-        if name == "turn_to_free":
+        if name == "turn_to_path" and plan_bearing is not None:
+            if plan_bearing != self._bearing:
+                # A fresh command says where the plan leads now, from about this heading (the
+                # agent calls at its control rate, several times per command).
+                self._target = pose[2] + plan_bearing
+                self._bearing = plan_bearing
+            self._towards_plan = True
+        if name in ("turn_to_free", "turn_to_path"):
             return self._turn(pose, refused)
         return 0.0, 0.0  # wait, or a recovery this robot does not run: stand still
 
@@ -139,6 +170,9 @@ class RecoveryMotion:
     def _begin(self, name: str, pose: Pose) -> None:
         self.running, self._start = name, pose
         self._turn_sign = 0.0
+        self._towards_plan = False
+        self._shunt_direction = 1.0
+        self._bearing = None
         x, y, yaw = pose
         p = self.params
         if name == "back_off":
@@ -146,7 +180,8 @@ class RecoveryMotion:
             if point is None:
                 point = (x - p.back_off_m * math.cos(yaw), y - p.back_off_m * math.sin(yaw))
             self._target = point
-        elif name == "turn_to_free":
+        elif name in ("turn_to_free", "turn_to_path"):
+            # turn_to_path without the plan's direction (no plan) turns to free space too.
             self._target = yaw + self.freest_direction(pose)
 
     def _back_off(self, pose: Pose) -> tuple[float, float]:
@@ -178,17 +213,49 @@ class RecoveryMotion:
     def _turn(self, pose: Pose, refused: bool) -> tuple[float, float]:
         remaining = math.remainder(self._target - pose[2], 2.0 * math.pi)
         if abs(remaining) < ALIGNED_RAD:
-            return 0.0, 0.0
-        if self._turn_sign == 0.0 and refused:  # the shorter way is blocked: once, the other
+            return self._drive_on(remaining, pose) if self._towards_plan else (0.0, 0.0)
+        if self._turn_sign == 0.0 and refused and not self._towards_plan:
+            # The shorter way to the freest sector is blocked: once, the other way.
             self._turn_sign = -math.copysign(1.0, remaining)
         sign = self._turn_sign or math.copysign(1.0, remaining)
-        for way in (sign, -sign):
-            command = self._turning(way, pose)
-            if command is not None:
-                if way != sign:  # the shield lets it turn only the other way round
-                    self._turn_sign = way
-                return command
+        command = self._turning(sign, pose)
+        if command is None and self._towards_plan:
+            # Towards the plan: the other way round if that turns on the spot, else shunt
+            # forward or back along the heading, a few cm, to where the shorter turn gets
+            # through (a several-point turn).
+            other = self._turning(-sign, pose)
+            if other is not None and other[0] == 0.0:
+                self._turn_sign = -sign
+                return other
+            command = self._shunt(pose)
+        if command is not None:
+            return command
+        command = self._turning(-sign, pose)
+        if command is not None:  # the shield lets it turn only the other way round
+            self._turn_sign = -sign
+            return command
         return 0.0, sign * min(self.params.turn_speed, self.limits.w_max)  # refused: heard
+
+    def _drive_on(self, remaining: float, pose: Pose) -> tuple[float, float]:
+        """Facing the plan: on along it slowly for the rest of the recovery's time (Nav2's
+        drive-on-heading), steering to keep facing it, if the shield lets that through."""
+        v = self.params.drive_on_speed
+        w = max(-self.limits.w_max, min(self.limits.w_max, 2.0 * remaining))
+        return (v, w) if self._admitted(v, w, pose) is not None else (0.0, 0.0)
+
+    def _shunt(self, pose: Pose) -> tuple[float, float] | None:
+        """A straight creep along the heading the shield lets through, within `shunt_m` of
+        where the recovery started: on the way it went last, else back the other way."""
+        x, y, yaw = pose
+        ahead = (x - self._start[0]) * math.cos(yaw) + (y - self._start[1]) * math.sin(yaw)
+        speed = self.params.shunt_speed
+        for direction in (self._shunt_direction, -self._shunt_direction):
+            if direction * ahead >= self.params.shunt_m:
+                continue  # as far as it goes this way
+            if self._admitted(direction * speed, 0.0, pose) is not None:
+                self._shunt_direction = direction
+                return direction * speed, 0.0
+        return None
 
     def _turning(self, way: float, pose: Pose) -> tuple[float, float] | None:
         """The command turning `way` (+1 left) fastest that the shield lets through: on the

@@ -4,11 +4,13 @@ cancelled, with recovery behaviours tried in order while the robot is stuck.
 The edge decides because it holds the plan and sees every tick; what a recovery moves is
 decided where the freshest data is (docs/protocol.md, "Goal outcomes"):
 
-- ``back_off``, ``turn_to_free``, ``wait``: motions of the robot itself, from its own
-  odometry trail and raw scan, each command through its shield (robot_agent.recovery).
-  While one runs, the tick's waypoint carries its name and the inference stage answers with
-  a zero command tagged ``recovery:<name>``, so the robot moves only while fresh commands
-  come.
+- ``back_off``, ``turn_to_free``, ``turn_to_path``, ``wait``: motions of the robot itself,
+  from its own odometry trail and raw scan, each command through its shield
+  (robot_agent.recovery). While one runs, the tick's waypoint carries its name and the
+  inference stage answers with a zero command tagged ``recovery:<name>`` carrying the
+  plan's direction (``plan_bearing``), so the robot moves only while fresh commands come.
+  A ``turn_to_path`` ends once the robot has moved ``turn_done_m`` from where it began:
+  facing the plan and on along it, it is free.
 - ``clear_and_replan``: the robot's costmap is dropped (its obstacle layer rebuilt from the
   next scan) and the global plan made again; ``sp_handoff``: a robot on the SAC planner is
   planned by SP for a short stretch.
@@ -34,8 +36,11 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import numpy as np
 from pydantic import BaseModel, Field, field_validator
 
+from common.geometry import distance_and_bearing
+from common.gridpath import point_along
 from common.messages import (
     RECOVERY_BEHAVIOURS,
     GoalOutcome,
@@ -63,25 +68,44 @@ RETRIED_PLAN_FAILURES = {
     GOAL_BLOCKED_NOW: "no plan: goal in an obstacle seen now",
 }
 EVENTS = ("stuck", "recoveries", "reached", "aborted", "cancelled")
+# How far along the plan, past its point nearest the robot, the plan's direction is taken
+# (plan_bearing), m: beyond the robot's own half length, near enough that a tight turn's
+# corner does not cut the way on.
+PLAN_LOOKAHEAD_M = 0.5
 
 
 class RecoveryParams(BaseModel):
     order: list[str] = Field(
-        default_factory=lambda: [
-            "sp_handoff",
-            *(n for n in RECOVERY_BEHAVIOURS if n != "sp_handoff"),
-        ],
-        description="Recoveries tried on a stuck robot, in this order (sp_handoff only for SAC: "
-        "first, because a stuck SAC robot is most often its policy asking again and again for "
-        "a motion the shield refuses, which the SP planner does not; docs/results.md).",
+        default_factory=lambda: ["back_off", "turn_to_free", "wait", "clear_and_replan"],
+        description="Recoveries tried on a stuck robot, in this order, for a planner without "
+        "an order of its own in planner_orders (sp_handoff only ever for SAC).",
+    )
+    planner_orders: dict[str, list[str]] = Field(
+        default_factory=lambda: {
+            "sac": ["turn_to_path", "sp_handoff", "back_off", "wait", "clear_and_replan"]
+        },
+        description="A planner's own order instead of `order`. SAC's starts with turn_to_path, "
+        "a several-point turn towards the plan's way on, which frees a policy wedged across a "
+        "tight turn that neither it, nor SP, nor a back-off gets out; then the SP planner, "
+        "for a policy asking again and again for a motion the shield refuses. DWA, its way "
+        "blocked by a pedestrian that stopped, does better backing off and turning to free "
+        "space: turned towards the plan it faces the pedestrian again (docs/results.md).",
     )
     back_off_s: float = Field(2.5, ge=0, description="Time given to back_off, s.")
     turn_to_free_s: float = Field(3.0, ge=0, description="Time given to turn_to_free, s.")
+    turn_to_path_s: float = Field(3.0, ge=0, description="Time given to turn_to_path, s.")
     wait_s: float = Field(2.0, ge=0, description="Time to wait for a moving obstacle, s.")
     clear_and_replan_s: float = Field(
         0.0, ge=0, description="Time given to clear_and_replan (0: one tick), s."
     )
     sp_handoff_s: float = Field(5.0, ge=0, description="Time the SP planner drives, s.")
+    turn_done_m: float = Field(
+        0.2,
+        gt=0,
+        description="A turn_to_path ends once the robot is this far from where it started, m: "
+        "facing the plan, it drives on along it (robot_agent.recovery) and is free, so the "
+        "planner takes over; farther than the turn's own shunts (0.15 m) go.",
+    )
     max_recoveries: int = Field(10, ge=0, description="Recoveries per goal before aborting.")
 
     @field_validator("order")
@@ -91,6 +115,18 @@ class RecoveryParams(BaseModel):
         if unknown:
             raise ValueError(f"unknown recoveries {unknown}: choose from {RECOVERY_BEHAVIOURS}")
         return order
+
+    @field_validator("planner_orders")
+    @classmethod
+    def _all_known(cls, orders: dict[str, list[str]]) -> dict[str, list[str]]:
+        for order in orders.values():
+            cls._known(order)
+        return orders
+
+    def order_for(self, planner: str) -> list[str]:
+        """The recoveries a robot on `planner` is given, in order (sp_handoff still only
+        where the planner is SAC)."""
+        return self.planner_orders.get(planner, self.order)
 
     def duration(self, name: str) -> float:
         return getattr(self, f"{name}_s")
@@ -124,7 +160,8 @@ class GoalParams(BaseModel):
     def recoveries_for(self, planner: str, has_sp: bool = True) -> list[str]:
         """The recoveries a stuck robot on `planner` gets, in order, before it is aborted."""
         rp = self.recovery
-        names = [n for n in rp.order if n != "sp_handoff" or (planner == "sac" and has_sp)]
+        order = rp.order_for(planner)
+        names = [n for n in order if n != "sp_handoff" or (planner == "sac" and has_sp)]
         return names[: rp.max_recoveries]
 
     def abort_bound_s(self, planner: str = "sac", has_sp: bool = True) -> float:
@@ -152,6 +189,7 @@ class _Followed:
     recovery: str | None = None
     recovery_until: float = 0.0
     recovery_refused: int = 0  # ticks in a row the shield refused the running recovery's commands
+    recovery_from: tuple[float, float] = (0.0, 0.0)  # where the running recovery started
     next_index: int = 0  # into the recovery order; back to 0 after progress
     progressed_at_recovery: int = 0
     first_tick: bool = True
@@ -320,6 +358,9 @@ class GoalSupervisor:
                 # The SP planner's commands are refused as the policy's were: it is not
                 # driving, so its remaining time goes to the next recovery.
                 followed.recovery_until = min(followed.recovery_until, t)
+            moved = math.dist(position, followed.recovery_from)
+            if followed.recovery == "turn_to_path" and moved >= self.params.recovery.turn_done_m:
+                followed.recovery_until = min(followed.recovery_until, t)  # free: plan again
             if t < followed.recovery_until:
                 return
             log.info("robot %s: recovery %s ended", robot_id, followed.recovery)
@@ -336,9 +377,13 @@ class GoalSupervisor:
             self.counters["stuck"] += 1
             # Stuck since the window ran out, or now when refusals declared it sooner.
             since = min(t, followed.checker.deadline)
-            self._recover(robot_id, followed, since, waypoint.plan_ok, plan_status, planner)
+            self._recover(
+                robot_id, followed, since, position, waypoint.plan_ok, plan_status, planner
+            )
 
-    def _recover(self, robot_id, followed: _Followed, since, plan_ok, plan_status, planner) -> None:
+    def _recover(
+        self, robot_id, followed: _Followed, since, position, plan_ok, plan_status, planner
+    ) -> None:
         rp = self.params.recovery
         name = self._next_recovery(followed, planner)
         if name is None or followed.recoveries >= rp.max_recoveries:
@@ -350,6 +395,7 @@ class GoalSupervisor:
         followed.recovery = name
         followed.recovery_until = since + rp.duration(name)
         followed.recovery_refused = 0
+        followed.recovery_from = position
         followed.recoveries += 1
         followed.history.append(name)
         followed.changed = True
@@ -393,7 +439,7 @@ class GoalSupervisor:
             self._replan(robot_id)
 
     def _next_recovery(self, followed: _Followed, planner: str) -> str | None:
-        order = self.params.recovery.order
+        order = self.params.recovery.order_for(planner)
         while followed.next_index < len(order):
             name = order[followed.next_index]
             followed.next_index += 1
@@ -457,3 +503,19 @@ def _blocked_by_the_map(waypoint_stage, waypoint: Waypoint, position) -> bool:
     if planner.static_map is None:
         return False
     return planner.plan(position, (waypoint.goal_x, waypoint.goal_y)).status == "goal_blocked"
+
+
+def plan_bearing(
+    path: np.ndarray, x: float, y: float, yaw: float, lookahead_m: float = PLAN_LOOKAHEAD_M
+) -> float | None:
+    """The direction the plan leads on from the robot at (x, y, yaw): the bearing, rad from
+    its heading in (-pi, pi], of the point `lookahead_m` along `path` past the path's point
+    nearest the robot. None for a path of fewer than two points, or one that ends on the
+    robot: no direction to send (VelocityCommand.plan_bearing)."""
+    points = np.asarray(path, dtype=np.float64)
+    if len(points) < 2:
+        return None
+    nearest = int(np.argmin(np.hypot(points[:, 0] - x, points[:, 1] - y)))
+    (tx, ty), _ = point_along(points[nearest:], lookahead_m)
+    distance, bearing = distance_and_bearing(x, y, yaw, float(tx), float(ty))
+    return None if distance < 1e-6 else bearing

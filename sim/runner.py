@@ -29,7 +29,14 @@ import numpy as np
 from common.costmap import CostmapParams
 from common.grid import OCCUPIED_THRESHOLD
 from common.gridpath import path_length
-from common.messages import RECOVERY_PLANNER_PREFIX, Goal, LaserScan, Odometry, ShieldVerdict
+from common.messages import (
+    RECOVERY_PLANNER_PREFIX,
+    Goal,
+    LaserScan,
+    Odometry,
+    ShieldVerdict,
+    VelocityCommand,
+)
 from common.robot import CONTROL_PERIOD_S, DriveLimits, LidarParams
 from robot_agent.recovery import RecoveryMotion, RecoveryMotionParams
 from robot_agent.shield import planner_verdict
@@ -222,7 +229,7 @@ class ClosedLoop:
                 res.reached = True
                 break
             cmd = self.inference.plan(costmap, waypoint)
-            v_cmd, w_cmd = self._robot_side(cmd.planner, cmd.v, cmd.w, scan)
+            v_cmd, w_cmd = self._robot_side(cmd, scan)
             if self.shield is not None:
                 # The scan is this tick's, taken where the robot stands: no motion to undo.
                 self.shield.set_scan(scan)
@@ -249,17 +256,18 @@ class ClosedLoop:
             res.ticks.append(self._tick(t, 0.0, 0.0, math.inf, (math.nan, math.nan)))
         return res
 
-    def _robot_side(self, planner: str, v: float, w: float, scan: LaserScan) -> tuple[float, float]:
+    def _robot_side(self, cmd: VelocityCommand, scan: LaserScan) -> tuple[float, float]:
         """The command as the robot agent makes it: a recovery motion when the edge asks for
         one (robot_agent.recovery), else the edge's own."""
         pose = (self.robot.x, self.robot.y, self.robot.yaw)
-        if planner.startswith(RECOVERY_PLANNER_PREFIX):
+        if cmd.planner.startswith(RECOVERY_PLANNER_PREFIX):
             self.motion.set_scan(scan, pose)
-            name = planner.removeprefix(RECOVERY_PLANNER_PREFIX)
-            return self.motion.command(name, pose, self._verdict == "shield_stop")
+            name = cmd.planner.removeprefix(RECOVERY_PLANNER_PREFIX)
+            refused = self._verdict == "shield_stop"
+            return self.motion.command(name, pose, refused, cmd.plan_bearing)
         self.motion.stop()
         self.motion.record(pose)
-        return v, w
+        return cmd.v, cmd.w
 
     def _tick(self, t: float, v_cmd: float, w_cmd: float, front: float, waypoint) -> Tick:
         r = self.robot

@@ -35,23 +35,24 @@ def applied_commands(wrap) -> tuple[np.ndarray, dict]:
     return np.array(applied), result
 
 
-def test_held_back_by_the_shield_the_robot_is_handed_to_sp_before_the_progress_window_ends():
-    shielded, result = applied_commands(shielded_actor)
-    assert result["outcome"] == "timeout"  # it never finds the door
-    assert result["stood_m"] < 0.5  # a stand-off: held at the wall for good
+def test_held_back_by_the_shield_the_robot_turns_towards_the_plan_before_the_window_ends():
+    shielded, held = applied_commands(shielded_actor)
+    assert held["outcome"] == "timeout"  # it never finds the door
+    assert held["stood_m"] < 0.5  # a stand-off: held at the wall for good
     assert (shielded[:, 0] >= 0.0).all() and (np.abs(shielded[:, 1]) < 0.1).all()
     recovering, result = applied_commands(recovering_actor)
-    # The shield slows it to a crawl at the wall, never refusing outright: the held rule,
-    # not the refusals, declares it stuck, and the SAC robot goes to the SP planner first.
-    assert result["refused"] == 0
-    assert result["recoveries"][0] == "sp_handoff"
+    # The shield slows it to a crawl at the wall, refusing now and then: the held rule
+    # declares it stuck, and the SAC robot turns towards its plan first.
+    assert result["refused"] > 0
+    assert result["recoveries"][0] == "turn_to_path"
     params = ProgressParams()
-    handed = int(np.flatnonzero(np.abs(recovering[:, 1]) >= 0.1)[0])  # SP's first: a turn
-    assert handed * 0.2 < params.progress_timeout_s  # sooner than the progress window
+    turned = int(np.flatnonzero(np.abs(recovering[:, 1]) >= 0.1)[0])  # the recovery's turn
+    assert turned * 0.2 < params.progress_timeout_s  # sooner than the progress window
     # In the held window before, it crept less than the progress rate asks for.
     window = round(params.held_window_s / 0.2)
-    assert 0.0 < recovering[handed - window : handed, 0].sum() * 0.2 < params.held_progress_m
-    assert result["stood_m"] >= 0.5  # not stood off
+    assert 0.0 < recovering[turned - window : turned, 0].sum() * 0.2 < params.held_progress_m
+    # It moved off the spot it was held at (the actor then drives on into the wall again).
+    assert result["stood_m"] > held["stood_m"] + 0.2
 
 
 def test_eval_with_recoveries_needs_the_shield_and_reports_both(tmp_path, capsys):

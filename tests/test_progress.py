@@ -5,13 +5,15 @@ from __future__ import annotations
 
 import math
 
+import msgpack
 import numpy as np
 import pytest
 
+from common.codec import decode, encode
 from common.grid import empty_grid
-from common.messages import RECOVERY_BEHAVIOURS, Waypoint
+from common.messages import RECOVERY_BEHAVIOURS, ROBOT_RECOVERIES, VelocityCommand, Waypoint
 from robot_agent.shield import SafetyShield
-from services.goal_outcome import GoalParams, GoalSupervisor, RecoveryParams
+from services.goal_outcome import GoalParams, GoalSupervisor, RecoveryParams, plan_bearing
 from services.inference.registry import make_planner
 from services.inference.stage import InferenceStage
 from services.progress import ProgressChecker, ProgressParams
@@ -92,10 +94,13 @@ def test_a_slowed_command_still_makes_progress():
 def test_a_robot_the_shield_holds_back_to_a_crawl_is_stuck_after_the_held_window():
     params = ProgressParams()
     crawl = 0.5 * params.held_progress_m / params.held_window_s  # half the rate asked for
+    # Fighting a wall: slowed to a crawl, and every third command refused.
+    verdicts = ["shield_stop" if k % 3 == 0 else "shield_slow" for k in range(60)]
     checker = ProgressChecker(params)
-    stuck = [checker.update(crawl * k * TICK, 0.0, k * TICK, "shield_slow") for k in range(60)]
+    stuck = [checker.update(crawl * k * TICK, 0.0, k * TICK, v) for k, v in enumerate(verdicts)]
     assert stuck.index(True) * TICK == pytest.approx(params.held_window_s)
     assert params.held_window_s < params.progress_timeout_s
+    assert checker.refused_ticks < params.max_refused_ticks  # not the refusals' rule
     # Creeping on at the shield's creep speed (a quarter of 0.5 m/s) is progress, and a clear
     # tick between held ones starts the held window over.
     checker = ProgressChecker(params)
@@ -110,16 +115,28 @@ def test_a_robot_the_shield_holds_back_to_a_crawl_is_stuck_after_the_held_window
 # --- the goal supervisor --------------------------------------------------------------------
 
 
+def test_only_slowed_on_every_tick_a_planner_creeping_on_gets_the_full_window():
+    # DWA creeping up to a box: every command slowed, hardly any refused. It is given the
+    # progress window (it frees itself, or the window's end declares it stuck).
+    params = ProgressParams()
+    crawl = 0.5 * params.held_progress_m / params.held_window_s
+    verdicts = ["shield_stop" if k % 10 == 0 else "shield_slow" for k in range(100)]
+    checker = ProgressChecker(params)
+    stuck = [checker.update(crawl * k * TICK, 0.0, k * TICK, v) for k, v in enumerate(verdicts)]
+    assert stuck.index(True) * TICK == pytest.approx(params.progress_timeout_s)
+
+
 def test_a_robot_that_never_moves_gets_every_recovery_in_order_then_is_aborted_with_the_reason():
     supervisor = GoalSupervisor()
     planned, results = drive(supervisor, 600)
-    order = RecoveryParams().order
-    assert sorted(order) == sorted(RECOVERY_BEHAVIOURS) and order[0] == "sp_handoff"
+    order = RecoveryParams().order_for("sac")
+    assert set(order) <= set(RECOVERY_BEHAVIOURS) and order[0] == "turn_to_path"
+    assert "sp_handoff" in order and "sp_handoff" not in RecoveryParams().order_for("dwa")
     assert supervisor.history("r1") == order
     ended = [r for r in results if r.outcome != "active"]
     assert ended[0].outcome == "aborted"
-    assert ended[0].reason == f"stuck after {len(RECOVERY_BEHAVIOURS)} recoveries"
-    assert ended[0].recoveries == len(RECOVERY_BEHAVIOURS)
+    assert ended[0].reason == f"stuck after {len(order)} recoveries"
+    assert ended[0].recoveries == len(order)
     # Each recovery was on the waypoints planned on while it ran, in the same order.
     seen = [wp.recovery for wp in planned if wp.recovery is not None]
     assert [name for k, name in enumerate(seen) if k == 0 or seen[k - 1] != name] == order
@@ -177,20 +194,53 @@ def test_sp_handoff_is_tried_only_for_the_sac_planner():
     supervisor = GoalSupervisor()
     for seq in range(600):
         supervisor.review(waypoint(seq), (0.0, 0.0), "clear", "ok", "dwa")
-    assert supervisor.history("r1") == [n for n in RECOVERY_BEHAVIOURS if n != "sp_handoff"]
+    assert supervisor.history("r1") == RecoveryParams().order_for("dwa")
+    assert "sp_handoff" not in supervisor.history("r1")
     assert supervisor.snapshot()["r1"]["reason"] == "stuck after 4 recoveries"
 
 
 def test_progress_after_a_recovery_starts_the_order_over():
     supervisor = GoalSupervisor(GoalParams(recovery=RecoveryParams(max_recoveries=3)))
-    _, _ = drive(supervisor, 60)  # stuck at 10 s: the SP hand-off first (SAC)
-    assert supervisor.history("r1") == ["sp_handoff"]
+    _, _ = drive(supervisor, 60)  # stuck at 10 s: the turn towards the plan first (SAC)
+    assert supervisor.history("r1") == ["turn_to_path"]
     # It moves on (1 m in 10 s), then stands again.
     moved = drive(supervisor, 50, start=60, position=lambda seq: (0.02 * (seq - 60), 0.0))
     assert moved[1][-1].outcome == "active"
     drive(supervisor, 200, start=110, position=lambda seq: (1.0, 0.0))
-    assert supervisor.history("r1") == ["sp_handoff", "sp_handoff", "back_off"]
+    assert supervisor.history("r1") == ["turn_to_path", "turn_to_path", "sp_handoff"]
     assert supervisor.snapshot()["r1"]["reason"] == "stuck after 3 recoveries"
+
+
+def test_a_turn_to_the_path_ends_once_the_robot_has_moved_clear_and_its_planner_plans_again():
+    params = GoalParams()
+    supervisor = GoalSupervisor(params)
+    planned, _ = drive(supervisor, 51)  # stuck at 10 s: turn_to_path
+    assert planned[-1].recovery == "turn_to_path"
+    # It turns, then drives on along the plan at 0.15 m/s: 0.2 m from where it began at 1.4 s.
+    speed = 0.15
+    on, _ = drive(supervisor, 15, start=51, position=lambda seq: (speed * (seq - 51) * TICK, 0))
+    running = [wp.recovery for wp in on]
+    ended_at = running.index(None) * TICK
+    assert ended_at == pytest.approx(params.recovery.turn_done_m / speed, abs=TICK + 1e-9)
+    assert ended_at < params.recovery.turn_to_path_s  # before the recovery's time is up
+    # A robot that only turns (stays put) keeps the recovery for its whole time.
+    supervisor = GoalSupervisor(params)
+    planned, _ = drive(supervisor, 51 + round(params.recovery.turn_to_path_s / TICK) - 1)
+    assert planned[-1].recovery == "turn_to_path"
+
+
+def test_the_plan_bearing_is_the_direction_of_the_plan_ahead_of_its_nearest_point():
+    path = np.array([[float(x), 0.0] for x in np.arange(0.0, 2.05, 0.05)], np.float32)
+    path = np.vstack([path, [[2.0, y] for y in np.arange(0.05, 2.05, 0.05)]]).astype(np.float32)
+    # Beside the plan's start, facing away from it: the plan leads on 0.5 m along it.
+    assert plan_bearing(path, 0.0, 0.0, math.pi) == pytest.approx(math.pi, abs=1e-6)
+    assert plan_bearing(path, 1.0, 0.1, math.pi / 2) == pytest.approx(
+        math.atan2(-0.1, 0.5) - math.pi / 2, abs=1e-3
+    )
+    # Past the corner the way on is up the second leg.
+    assert plan_bearing(path, 2.0, 1.0, 0.0) == pytest.approx(math.pi / 2, abs=1e-3)
+    assert plan_bearing(path[:1], 0.0, 0.0, 0.0) is None
+    assert plan_bearing(path, *path[-1], 0.0) is None  # at its end: nowhere on to go
 
 
 def test_a_goal_in_an_obstacle_of_the_map_or_outside_it_is_aborted_at_its_first_tick():
@@ -292,12 +342,25 @@ def test_a_cancel_that_comes_before_the_goals_first_tick_cancels_it():
 
 def test_the_inference_stage_answers_robot_side_recoveries_with_their_tagged_zero_command():
     stage = InferenceStage({"sac": make_planner("dwa"), "sp": make_planner("sp")}, "sac")
-    for name in ("back_off", "turn_to_free", "wait"):
-        wp = waypoint(0).model_copy(update={"recovery": name})
+    # The plan leads off to the robot's left (it stands at the origin facing +x).
+    path = np.array([[0.0, 0.05 * k] for k in range(40)], np.float32)
+    for name in ROBOT_RECOVERIES:
+        wp = waypoint(0, path=path).model_copy(update={"recovery": name})
         command = stage.plan(_costmap(wp), wp)
         assert (command.planner, command.v, command.w) == (f"recovery:{name}", 0.0, 0.0)
-    handoff = waypoint(0).model_copy(update={"recovery": "sp_handoff"})
+        assert command.plan_bearing == pytest.approx(math.pi / 2)
+        assert decode(encode(command), VelocityCommand) == command
+    no_plan = waypoint(0, plan_ok=False).model_copy(update={"recovery": "turn_to_path"})
+    assert stage.plan(_costmap(no_plan), no_plan).plan_bearing is None
+    handoff = waypoint(0, path=path).model_copy(update={"recovery": "sp_handoff"})
     assert stage.plan(_costmap(handoff), handoff).planner == "sp"
+    # A planned command carries no bearing, nor its key on the wire: decoders older than
+    # the field accept it.
+    planned = stage.plan(_costmap(waypoint(0, path=path)), waypoint(0, path=path))
+    assert planned.plan_bearing is None
+    assert "plan_bearing" not in msgpack.unpackb(encode(planned))
+    old_payload = msgpack.packb({k: v for k, v in planned.model_dump().items()}, use_bin_type=True)
+    assert decode(old_payload, VelocityCommand).plan_bearing is None
 
 
 def _costmap(wp: Waypoint):

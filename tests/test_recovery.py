@@ -31,7 +31,7 @@ from robot_agent.shield import HELD_FRACTION, SafetyShield, planner_verdict
 from sacplanner.cli import main
 from sacplanner.commands.health import query_health
 from services.edge import EdgeSettings
-from services.goal_outcome import GoalParams
+from services.goal_outcome import GoalParams, plan_bearing
 from services.progress import ProgressParams
 from sim.driver import SimWorld
 from sim.shapes import border_walls, fill_box
@@ -138,6 +138,62 @@ def test_wedged_in_a_corridor_turn_to_free_creeps_through_the_turn_the_shield_re
     # It turned to its freest direction, staying where it was in the corridor.
     assert abs(math.remainder(pose[2] - target, 2 * math.pi)) < 0.15
     assert math.dist(pose[:2], (0.0, 0.02)) < 0.05
+
+
+def test_wedged_across_a_corridor_turn_to_path_turns_towards_the_plan_and_drives_on_along_it():
+    # The same wedge; the plan runs along the corridor (+x), 49 degrees to the robot's right,
+    # the way the edge's command says (plan_bearing). Turning on the spot is refused either
+    # way; the motion turns towards the plan, creeping or shunting a few cm, then follows it.
+    xs = np.arange(-2.0, 2.0, 0.01)
+    walls = np.concatenate([np.stack([xs, np.full_like(xs, sy)], axis=1) for sy in (0.3, -0.3)])
+    path = np.stack([np.linspace(-1.0, 2.0, 61), np.zeros(61)], axis=1)
+    shield, motion = SafetyShield(), RecoveryMotion()
+    start = (0.0, 0.02, 0.85)
+    shield.set_points(to_robot_frame(walls, *start))
+    for w in (0.8, -0.8):
+        v_out, w_out, state = shield.filter(0.0, w)
+        assert state == "shield_stop" or abs(w_out) < HELD_FRACTION * DriveLimits().w_max
+    pose, refused, faced_at = start, 0, None
+    for k in range(round(6.0 / DT)):  # the agent's loop: the motion, then the real shield
+        points = to_robot_frame(walls, *pose)
+        motion.set_points(points, pose)
+        shield.set_points(points)
+        bearing = plan_bearing(path, *pose)
+        v, w, state = shield.filter(*motion.command("turn_to_path", pose, False, bearing))
+        refused += state == "shield_stop"
+        x, y, yaw = pose
+        pose = (x + v * math.cos(yaw) * DT, y + v * math.sin(yaw) * DT, yaw + w * DT)
+        if faced_at is None and abs(pose[2]) < 0.1:
+            faced_at = k * DT
+    assert refused == 0
+    assert faced_at is not None and faced_at < 5.0  # it faces the plan
+    assert abs(pose[2]) < 0.1 and abs(pose[1]) < 0.05  # and keeps facing it, mid-corridor
+    assert pose[0] > 0.2  # on along it: the edge's turn_done_m ends the recovery there
+
+
+def test_turn_to_path_turns_the_way_the_plan_leads_not_to_the_freest_side():
+    motion = RecoveryMotion()
+    pose = (0.0, 0.0, 0.0)
+    free_only_to_the_right(motion, pose)  # boxed in at 0.4 m: room to turn, not to drive
+    assert motion.freest_direction(pose) == pytest.approx(-math.pi / 2)
+    poses, commands = drive_towards(motion, pose, bearing_to=(0.0, 1.0), seconds=4.0)
+    assert all(w >= 0.0 for _, w in commands)  # to the left, where the plan leads
+    assert poses[-1][2] == pytest.approx(math.pi / 2, abs=0.1)
+    assert commands[-1] == (0.0, 0.0)  # facing it; the box leaves no room to drive on
+
+
+def drive_towards(motion: RecoveryMotion, pose, bearing_to, seconds: float):
+    """`drive` of turn_to_path, each command with the bearing of the point `bearing_to` as
+    the edge's plan_bearing."""
+    x, y, yaw = pose
+    poses, commands = [pose], []
+    for _ in range(round(seconds / DT)):
+        bearing = math.remainder(math.atan2(bearing_to[1] - y, bearing_to[0] - x) - yaw, math.tau)
+        v, w = motion.command("turn_to_path", (x, y, yaw), False, bearing)
+        commands.append((v, w))
+        x, y, yaw = x + v * math.cos(yaw) * DT, y + v * math.sin(yaw) * DT, yaw + w * DT
+        poses.append((x, y, yaw))
+    return poses, commands
 
 
 def test_wait_stands_still():
@@ -296,11 +352,18 @@ def test_facing_a_wall_the_shields_refusals_reach_the_edge_are_no_progress_and_i
         assert refused, "no refusal reached the edge"
         first_recovery = next(res for res in w.results if res.recovery is not None)
         # The split deployment's waypoint service does not know the robot's planner, so it
-        # tries the SP hand-off (first for SAC) for every robot; the worker knows it is SP.
-        expected = ["back_off"] if edge == "worker" else ["sp_handoff", "back_off"]
+        # gives every robot SAC's order (the turn towards the plan first); the worker knows
+        # the robot is on SP.
+        expected = ["back_off"] if edge == "worker" else ["turn_to_path"]
         assert first_recovery.recovery == expected[0]
         assert first_recovery.stamp >= refused[0].stamp  # declared after the refusals came
         assert w.recoveries()[: len(expected)] == expected
+        with w.lock:
+            recovering = [c for c in w.commands if c.planner.startswith("recovery:")]
+        # Each robot-side recovery's command carries the plan's direction: behind the robot.
+        assert recovering and all(c.plan_bearing is not None for c in recovering)
+        first = next(c for c in recovering if c.planner == f"recovery:{expected[0]}")
+        assert abs(first.plan_bearing) > math.pi / 2
         status = w.status_where(lambda s: s.goal_outcome == "reached")
         assert status is not None and status.recoveries >= 1
         assert r.robot.collision is None

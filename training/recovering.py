@@ -17,7 +17,7 @@ import numpy as np
 from common.messages import ROBOT_RECOVERIES, Waypoint
 from robot_agent.recovery import RecoveryMotion
 from robot_agent.shield import SafetyShield, planner_verdict
-from services.goal_outcome import GoalParams, GoalSupervisor
+from services.goal_outcome import GoalParams, GoalSupervisor, plan_bearing
 from training.env import PolarNavEnv
 
 ROBOT_ID = "eval"
@@ -45,7 +45,10 @@ class _Robot:
             v, w = 0.0, 0.0
         elif waypoint.recovery in ROBOT_RECOVERIES:
             self.motion.set_scan(scan, pose)
-            v, w = self.motion.command(waypoint.recovery, pose, self.verdict == "shield_stop")
+            bearing = plan_bearing(self.episode.path, *pose)  # as the edge's command carries it
+            v, w = self.motion.command(
+                waypoint.recovery, pose, self.verdict == "shield_stop", bearing
+            )
         else:
             self.motion.stop()
             self.motion.record(pose)

@@ -8,8 +8,8 @@ A robot whose goal is reached or ended, or whose global plan failed or is still 
 gets a zero command without consulting any planner; its ``planner`` field says why
 (``STOP_GOAL_REACHED``, ``STOP_NO_PLAN``, ``STOP_PLANNING``, ``stop:aborted``,
 ``stop:cancelled``) so the robot agent and operators can tell a stop from a planned halt.
-A robot running a robot-side recovery gets the zero command ``recovery:<name>`` (the robot
-drives the motion), one on ``sp_handoff`` is planned by SP.
+A robot running a robot-side recovery gets the zero command ``recovery:<name>`` with the
+plan's direction (the robot drives the motion), one on ``sp_handoff`` is planned by SP.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from common.messages import (
     VelocityCommand,
     Waypoint,
 )
+from services.goal_outcome import plan_bearing
 from services.inference.planners.base import LocalPlanner, PlannerInput, PlannerOutput
 
 log = logging.getLogger(__name__)
@@ -148,8 +149,8 @@ class InferenceStage:
         t_out = self._clock()
         trace = TraceEntry(stage=STAGE_NAME, t_in=t_in, t_out=t_out)
         return [
-            _command(waypoint, name, output, trace)
-            for (_, waypoint), (name, output) in zip(pairs, outputs, strict=True)
+            _command(costmap, waypoint, name, output, trace)
+            for (costmap, waypoint), (name, output) in zip(pairs, outputs, strict=True)
         ]
 
 
@@ -172,12 +173,17 @@ def plan_or_each(stage: InferenceStage, pairs: Sequence[Pair]) -> tuple[list[Vel
 
 
 def _command(
-    waypoint: Waypoint, planner: str, output: PlannerOutput, trace: TraceEntry
+    costmap: Costmap, waypoint: Waypoint, planner: str, output: PlannerOutput, trace: TraceEntry
 ) -> VelocityCommand:
+    bearing = None
+    if planner.startswith(RECOVERY_PLANNER_PREFIX) and waypoint.plan_ok:
+        # Where the plan leads on, for a robot-side turn towards it.
+        bearing = plan_bearing(waypoint.path, costmap.robot_x, costmap.robot_y, costmap.robot_yaw)
     return VelocityCommand(
         **waypoint.derived_header(trace),
         v=output.v,
         w=output.w,
         planner=planner,
         lost_sight=output.lost_sight,
+        plan_bearing=bearing,
     )
