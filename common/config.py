@@ -16,6 +16,7 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 EDGE_ENDPOINT = "tcp/127.0.0.1:7447"
+EDGE_TX_QUEUE_BATCHES = 16  # Zenoh's largest: a busy edge's sending threads fall behind in bursts
 
 _ENDPOINT = re.compile(r"^[a-z][a-z0-9+-]*/\S+$")  # <proto>/<address>[?...][#...]
 
@@ -55,6 +56,15 @@ class ZenohSettings(SacpSettings):
         default=None,
         description="Full Zenoh JSON5 config file; settings given explicitly are applied on top.",
     )
+    tx_queue_batches: int | None = Field(
+        default=EDGE_TX_QUEUE_BATCHES,
+        ge=1,
+        le=16,
+        description="Batches each priority's transmit queue holds (None: Zenoh's default, 2). "
+        "A sample that finds its queue full waits 1 ms, then is dropped: on an edge box whose "
+        "cores are all busy, Zenoh's sending thread can wait longer than that for a core, and "
+        "with 2 batches 1-2% of the ticks and commands were lost (docs/results.md).",
+    )
 
     @field_validator("listen", "connect", mode="before")
     @classmethod
@@ -82,7 +92,16 @@ class AgentZenohSettings(ZenohSettings):
 
     Peer mode, so the session opens while the edge is still down and Zenoh
     keeps connecting; `SACP_ZENOH__*` variables still override every field.
+    Zenoh's own transmit queues: on a congested radio link a deeper queue would only
+    hold old scans back.
     """
+
+    tx_queue_batches: int | None = Field(
+        default=None,
+        ge=1,
+        le=16,
+        description="Batches each priority's transmit queue holds (None: Zenoh's default, 2).",
+    )
 
     listen: Endpoints = Field(
         default_factory=list,

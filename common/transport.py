@@ -55,6 +55,9 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
         _insert(config, "connect/endpoints", settings.connect)
     if "multicast_scouting" in applied:
         _insert(config, "scouting/multicast/enabled", settings.multicast_scouting)
+    if "tx_queue_batches" in applied and settings.tx_queue_batches is not None:
+        for priority in ZENOH_PRIORITIES:
+            _insert(config, f"transport/link/tx/queue/size/{priority}", settings.tx_queue_batches)
 
     mode = config_mode(config)
     if mode == "client" and not connect_endpoints(config):
@@ -63,6 +66,19 @@ def make_config(settings: ZenohSettings) -> zenoh.Config:
             "set connect=[...] or SACP_ZENOH__CONNECT=tcp/<host>:7447"
         )
     return config
+
+
+# The transmit queues of a Zenoh link, one per priority (its config's names).
+ZENOH_PRIORITIES = (
+    "control",
+    "real_time",
+    "interactive_high",
+    "interactive_low",
+    "data_high",
+    "data",
+    "data_low",
+    "background",
+)
 
 
 def config_mode(config: zenoh.Config) -> str:

@@ -68,6 +68,8 @@ services:
     command: ["router"]
     environment:
       SACP_ZENOH__CONFIG_FILE: /etc/sacplanner/zenoh/router.json5
+      # Deeper transmit queues than Zenoh's 2 batches, for a busy edge box (common/config.py).
+      SACP_ZENOH__TX_QUEUE_BATCHES: "16"
       # Zenoh's log level (a refused certificate or login shows at warn).
       RUST_LOG: ${ZENOH_LOG:-warn}
     volumes:
@@ -94,6 +96,7 @@ services:
       SACP_ZENOH__MODE: client
       SACP_ZENOH__CONNECT: tcp/router:7447
       SACP_ZENOH__CONFIG_FILE: /etc/sacplanner/zenoh/client.json5
+      SACP_ZENOH__TX_QUEUE_BATCHES: "16"
       SACP_KEY_PREFIX: ${SACP_KEY_PREFIX:-sacp}
       SACP_METRICS__PORT: "9464"
       SACP_METRICS__ADDR: 0.0.0.0
@@ -108,6 +111,7 @@ services:
       SACP_ZENOH__MODE: client
       SACP_ZENOH__CONNECT: tcp/router:7447
       SACP_ZENOH__CONFIG_FILE: /etc/sacplanner/zenoh/client.json5
+      SACP_ZENOH__TX_QUEUE_BATCHES: "16"
       SACP_KEY_PREFIX: ${SACP_KEY_PREFIX:-sacp}
       SACP_METRICS__PORT: "9464"
       SACP_METRICS__ADDR: 0.0.0.0
@@ -122,6 +126,7 @@ services:
       SACP_ZENOH__MODE: client
       SACP_ZENOH__CONNECT: tcp/router:7447
       SACP_ZENOH__CONFIG_FILE: /etc/sacplanner/zenoh/client.json5
+      SACP_ZENOH__TX_QUEUE_BATCHES: "16"
       SACP_KEY_PREFIX: ${SACP_KEY_PREFIX:-sacp}
       SACP_METRICS__PORT: "9464"
       SACP_METRICS__ADDR: 0.0.0.0
@@ -147,6 +152,7 @@ services:
       SACP_ZENOH__MODE: client
       SACP_ZENOH__CONNECT: tcp/router:7447
       SACP_ZENOH__CONFIG_FILE: /etc/sacplanner/zenoh/client.json5
+      SACP_ZENOH__TX_QUEUE_BATCHES: "16"
       SACP_KEY_PREFIX: ${SACP_KEY_PREFIX:-sacp}
       SACP_METRICS__PORT: "9464"
       SACP_METRICS__ADDR: 0.0.0.0

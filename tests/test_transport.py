@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import queue
 import threading
 import time
@@ -12,8 +13,14 @@ import zenoh
 from netutil import loopback_endpoint
 
 from common import keys
-from common.config import EDGE_ENDPOINT, AgentZenohSettings, ZenohSettings
+from common.config import (
+    EDGE_ENDPOINT,
+    EDGE_TX_QUEUE_BATCHES,
+    AgentZenohSettings,
+    ZenohSettings,
+)
 from common.transport import (
+    ZENOH_PRIORITIES,
     agent_default,
     config_mode,
     connect_endpoints,
@@ -183,6 +190,29 @@ def test_default_settings_are_the_zero_configuration_edge_and_agent():
     agent = make_config(agent_settings)
     assert connect_endpoints(agent) == [EDGE_ENDPOINT]
     assert agent.get_json("listen/endpoints").replace(" ", "") == "[]"
+
+
+def _tx_queue_sizes(config) -> dict[str, int]:
+    return json.loads(config.get_json("transport/link/tx/queue/size"))
+
+
+def test_an_edge_session_queues_more_batches_than_zenohs_default_and_a_robot_does_not(tmp_path):
+    zenohs_default = _tx_queue_sizes(zenoh.Config())
+    assert set(zenohs_default) == set(ZENOH_PRIORITIES)
+    edge = _tx_queue_sizes(make_config(ZenohSettings()))
+    assert edge == dict.fromkeys(ZENOH_PRIORITIES, EDGE_TX_QUEUE_BATCHES)
+    assert all(n < EDGE_TX_QUEUE_BATCHES for n in zenohs_default.values())
+    assert _tx_queue_sizes(make_config(agent_default())) == zenohs_default
+    # Over a config file, only when given (the file is the base).
+    config_file = tmp_path / "zenoh.json5"
+    config_file.write_text('{ mode: "peer" }')
+    assert _tx_queue_sizes(make_config(ZenohSettings(config_file=str(config_file)))) == (
+        zenohs_default
+    )
+    given = ZenohSettings(config_file=str(config_file), tx_queue_batches=4)
+    assert _tx_queue_sizes(make_config(given)) == dict.fromkeys(ZENOH_PRIORITIES, 4)
+    with pytest.raises(ValueError, match="less than or equal to 16"):
+        ZenohSettings(tx_queue_batches=17)
 
 
 def test_environment_overrides_endpoints(monkeypatch):
