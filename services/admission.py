@@ -13,15 +13,6 @@ load grows, so the capacity rises with the robots admitted until the worker spen
 (its queue's tail grows; docs/results.md). Until a cost is measured every robot is
 admitted.
 
-The cost only counts a worker's own batches. When its core is shared (other workers, other
-processes, a saturated box), its ticks also wait for the CPU, before and between batches,
-and arrive late although the cost looks affordable. So admission also watches how long the
-oldest tick of each batch waited to be taken (`max_wait_ms`, averaged over a few batches):
-while that is over budget, the robots it serves are cut by `WAIT_DECREASE` at most once per
-`WAIT_STEP_S`; once it is well under budget again the limit rises by one robot per step
-(additive increase, multiplicative decrease, as TCP's congestion window), until the cost is
-the limit again.
-
 Robots are admitted first come, first served. When the capacity falls clearly below the
 robots admitted (by more than `RELEASE_MARGIN`: the cost rose), the ones admitted last are
 released first, so the robots that were served keep being served; a smaller dip only stops
@@ -36,7 +27,6 @@ from __future__ import annotations
 
 import math
 import threading
-import time
 
 from pydantic import BaseModel, Field
 
@@ -44,9 +34,6 @@ from common.robot import CONTROL_PERIOD_S
 
 COST_MEMORY_BATCHES = 100.0  # batches the cost remembers (exponential forgetting)
 RELEASE_MARGIN = 0.05  # admitted robots are released only beyond capacity * (1 + this)
-WAIT_MEMORY_BATCHES = 10.0  # batches the waiting time remembers
-WAIT_DECREASE = 0.9  # the wait limit's cut while ticks wait over budget
-WAIT_STEP_S = 0.5  # at most one cut or one rise of the wait limit per this long
 
 
 class AdmissionParams(BaseModel):
@@ -64,12 +51,6 @@ class AdmissionParams(BaseModel):
     retry_after_s: float = Field(
         1.0, gt=0, description="What a refusal tells the robot: ask again after this, s."
     )
-    max_wait_ms: float = Field(
-        20.0,
-        gt=0,
-        description="Budget for how long a batch's oldest tick waited to be taken, ms: "
-        "above it (a core shared with other work) the worker serves fewer robots.",
-    )
 
 
 class Admission:
@@ -82,9 +63,6 @@ class Admission:
         self._keep = 1.0 - 1.0 / COST_MEMORY_BATCHES
         self._batch_s = 0.0  # recent batches' wall time, exponentially weighted
         self._ticks = 0.0  # and their ticks
-        self._wait_s: float | None = None  # the batches' oldest tick's wait, weighted
-        self._wait_limit: int | None = None  # robots while ticks wait over budget (AIMD)
-        self._wait_step_at = -math.inf  # when the wait limit last moved
 
     @property
     def cost_s(self) -> float | None:
@@ -127,25 +105,14 @@ class Admission:
         with self._lock:
             self._admitted.pop(robot_id, None)
 
-    @property
-    def wait_ms(self) -> float | None:
-        """How long the recent batches' oldest ticks waited to be taken, ms."""
-        with self._lock:
-            return None if self._wait_s is None else 1000.0 * self._wait_s
-
-    def record_cost(
-        self, seconds: float, robots: int, waited_s: float = 0.0, now: float | None = None
-    ) -> list[str]:
-        """Account one batch of `robots` ticks that took `seconds`, its oldest tick taken
-        `waited_s` after it was ready (at time.monotonic() `now`); the robots released
+    def record_cost(self, seconds: float, robots: int) -> list[str]:
+        """Account one batch of `robots` ticks that took `seconds`; the robots released
         because the capacity fell below the robots admitted, last admitted first."""
         if robots <= 0:
             return []
-        now = time.monotonic() if now is None else now
         with self._lock:
             self._batch_s = self._keep * self._batch_s + seconds
             self._ticks = self._keep * self._ticks + robots
-            self._track_wait(waited_s, now)
             capacity = self._capacity()
             if capacity is None or len(self._admitted) <= capacity * (1.0 + RELEASE_MARGIN):
                 return []
@@ -154,38 +121,13 @@ class Admission:
                 del self._admitted[robot_id]
             return released
 
-    def _track_wait(self, waited_s: float, now: float) -> None:
-        """Move the wait limit (AIMD, module docstring) on the batches' weighted wait."""
-        weight = 1.0 / WAIT_MEMORY_BATCHES
-        w = waited_s if self._wait_s is None else (1 - weight) * self._wait_s + weight * waited_s
-        self._wait_s = w
-        if now - self._wait_step_at < WAIT_STEP_S:
-            return
-        budget = self.params.max_wait_ms / 1000.0
-        if w > budget and self._admitted:
-            limit = self._wait_limit if self._wait_limit is not None else len(self._admitted)
-            self._wait_limit = max(1, math.floor(min(limit, len(self._admitted)) * WAIT_DECREASE))
-            self._wait_step_at = now
-        elif w < budget / 2 and self._wait_limit is not None:
-            self._wait_limit += 1
-            self._wait_step_at = now
-            cost_capacity = self._cost_capacity()
-            if cost_capacity is None or self._wait_limit >= cost_capacity:
-                self._wait_limit = None  # the cost is the limit again
-
     def _cost(self) -> float | None:
         return self._batch_s / self._ticks if self._ticks > 0.0 else None
 
     def _capacity(self) -> int | None:
-        if self.params.max_robots is not None:
-            return self.params.max_robots
-        capacity = self._cost_capacity()
-        if self._wait_limit is None:
-            return capacity
-        return self._wait_limit if capacity is None else min(capacity, self._wait_limit)
-
-    def _cost_capacity(self) -> int | None:
         p = self.params
+        if p.max_robots is not None:
+            return p.max_robots
         cost = self._cost()
         if cost is None or cost <= 0:
             return None

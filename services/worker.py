@@ -131,12 +131,11 @@ class PipelineWorker(ZenohService):
         background = self.waypoint_stage.background
         if background is not None:  # the planner process (services.waypoint.background)
             health["planner"] = background.health()
-        cost, wait = self.admission.cost_s, self.admission.wait_ms
+        cost = self.admission.cost_s
         health["admission"] = {
             "admitted": len(self.admission.admitted),
             "capacity": self.admission.capacity,
             "cost_ms": None if cost is None else round(1000.0 * cost, 3),
-            "wait_ms": None if wait is None else round(wait, 3),
         }
         return health
 
@@ -215,7 +214,6 @@ class PipelineWorker(ZenohService):
         if not ready:
             return
         started = time.monotonic()
-        waited = started - min(ready_at for _, ready_at, _ in ready)
         with self.stage_lock:
             pairs: list[Pair] = []
             prepared = 0
@@ -224,7 +222,7 @@ class PipelineWorker(ZenohService):
                 ready = self._gather_more(started, len(pairs))
             if pairs:
                 self._plan_and_send(pairs)
-        released = self.admission.record_cost(time.monotonic() - started, prepared, waited)
+        released = self.admission.record_cost(time.monotonic() - started, prepared)
         for robot_id in released:
             self._ticks.discard(robot_id)
         self.counters.count("released", len(released))

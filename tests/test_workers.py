@@ -313,39 +313,6 @@ def test_a_cost_that_wavers_around_the_capacity_does_not_release_robots():
     assert sorted(released) == sorted(robots[20:]) and set(released[:2]) == set(robots[-2:])
 
 
-def test_ticks_that_wait_over_budget_cut_the_robots_served_and_the_limit_recovers_slowly():
-    # 2 ms a tick allows 80 robots, but the ticks wait 40 ms to be taken (the core is
-    # shared): every 0.5 s the robots served are cut by 10%, the last admitted released.
-    params = AdmissionParams(utilisation=0.8, tick_period_s=0.2, max_wait_ms=20.0)
-    admission = Admission(params)
-    robots = [f"r{k}" for k in range(50)]
-    assert all(admission.admit(r) for r in robots)
-    t, released = 0.0, []
-    for _ in range(10):  # 0.1 s of batches: one cut only
-        released += admission.record_cost(0.002, 1, waited_s=0.040, now=t)
-        t += 0.01
-    assert admission.capacity == 45 and released == robots[45:]
-    assert admission.wait_ms == pytest.approx(40.0)
-    while t < 1.05:  # two more steps: 45 -> 40 -> 36
-        released += admission.record_cost(0.002, 1, waited_s=0.040, now=t)
-        t += 0.01
-    assert admission.capacity == 36 and admission.admitted == robots[:36]
-    # A wait within budget but not well under it holds the limit where it is.
-    for _ in range(300):
-        admission.record_cost(0.002, 1, waited_s=0.015, now=t)
-        t += 0.01
-    assert admission.capacity == 36
-    # Well under budget: one robot more per step, up to what the cost allows (80).
-    for _ in range(100):  # 1 s: two steps
-        admission.record_cost(0.002, 1, waited_s=0.001, now=t)
-        t += 0.01
-    assert admission.capacity == 38 and admission.admit("new")
-    for _ in range(3000):
-        admission.record_cost(0.002, 1, waited_s=0.001, now=t)
-        t += 0.01
-    assert admission.capacity == 80
-
-
 @pytest.mark.timeout(120)
 def test_a_full_worker_refuses_the_robots_beyond_its_capacity_and_keeps_the_others_fresh():
     endpoint = loopback_endpoint()
