@@ -62,15 +62,6 @@ class ProgressParams(BaseModel):
         "with less than the progress rate covered, are stuck.",
     )
 
-    held_refused_fraction: float = Field(
-        0.25,
-        ge=0,
-        le=1,
-        description="Of the held window's ticks, the fraction the shield must have refused "
-        "for the held rule: a planner only slowed (creeping on where it steers, as DWA up to "
-        "a box) is given the full window; one fighting a wall is refused every few ticks.",
-    )
-
     @property
     def held_progress_m(self) -> float:
         """What a robot must cover in held_window_s while the shield holds it back, m."""
@@ -87,8 +78,7 @@ class ProgressChecker:
         self.refused_ticks = 0  # in a row
         self.refused_total = 0
         self.progressed = 0  # windows in which the robot covered min_progress_m
-        # x, y, t and whether refused, of the held ticks in a row
-        self._held: deque[tuple[float, float, float, bool]] = deque()
+        self._held: deque[tuple[float, float, float]] = deque()  # x, y, t of held ticks in a row
 
     def reset(self, x: float, y: float, t: float, *, after_recovery: bool = False) -> None:
         """Start a new window here and now (a new goal, progress, or a recovery just ended:
@@ -126,17 +116,12 @@ class ProgressChecker:
         if shield == "clear":
             self._held.clear()
             return False
-        self._held.append((x, y, t, shield == "shield_stop"))
+        self._held.append((x, y, t))
         window = self.params.held_window_s
         while len(self._held) > 1 and t - self._held[1][2] >= window:
             self._held.popleft()  # keep the newest pose at least a window old
-        hx, hy, ht, _ = self._held[0]
-        return (
-            t - ht >= window
-            and math.hypot(x - hx, y - hy) < self.params.held_progress_m
-            and sum(refused for *_, refused in self._held)
-            >= self.params.held_refused_fraction * len(self._held)
-        )
+        hx, hy, ht = self._held[0]
+        return t - ht >= window and math.hypot(x - hx, y - hy) < self.params.held_progress_m
 
     @property
     def deadline(self) -> float | None:

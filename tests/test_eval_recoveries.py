@@ -41,9 +41,8 @@ def test_held_back_by_the_shield_the_robot_turns_towards_the_plan_before_the_win
     assert held["stood_m"] < 0.5  # a stand-off: held at the wall for good
     assert (shielded[:, 0] >= 0.0).all() and (np.abs(shielded[:, 1]) < 0.1).all()
     recovering, result = applied_commands(recovering_actor)
-    # The shield slows it to a crawl at the wall, refusing now and then: the held rule
-    # declares it stuck, and the SAC robot turns towards its plan first.
-    assert result["refused"] > 0
+    # The shield slows it to a crawl at the wall: the held rule declares it stuck, and the
+    # SAC robot turns towards its plan first.
     assert result["recoveries"][0] == "turn_to_path"
     params = ProgressParams()
     turned = int(np.flatnonzero(np.abs(recovering[:, 1]) >= 0.1)[0])  # the recovery's turn

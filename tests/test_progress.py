@@ -94,13 +94,10 @@ def test_a_slowed_command_still_makes_progress():
 def test_a_robot_the_shield_holds_back_to_a_crawl_is_stuck_after_the_held_window():
     params = ProgressParams()
     crawl = 0.5 * params.held_progress_m / params.held_window_s  # half the rate asked for
-    # Fighting a wall: slowed to a crawl, and every third command refused.
-    verdicts = ["shield_stop" if k % 3 == 0 else "shield_slow" for k in range(60)]
     checker = ProgressChecker(params)
-    stuck = [checker.update(crawl * k * TICK, 0.0, k * TICK, v) for k, v in enumerate(verdicts)]
+    stuck = [checker.update(crawl * k * TICK, 0.0, k * TICK, "shield_slow") for k in range(60)]
     assert stuck.index(True) * TICK == pytest.approx(params.held_window_s)
     assert params.held_window_s < params.progress_timeout_s
-    assert checker.refused_ticks < params.max_refused_ticks  # not the refusals' rule
     # Creeping on at the shield's creep speed (a quarter of 0.5 m/s) is progress, and a clear
     # tick between held ones starts the held window over.
     checker = ProgressChecker(params)
@@ -113,17 +110,6 @@ def test_a_robot_the_shield_holds_back_to_a_crawl_is_stuck_after_the_held_window
 
 
 # --- the goal supervisor --------------------------------------------------------------------
-
-
-def test_only_slowed_on_every_tick_a_planner_creeping_on_gets_the_full_window():
-    # DWA creeping up to a box: every command slowed, hardly any refused. It is given the
-    # progress window (it frees itself, or the window's end declares it stuck).
-    params = ProgressParams()
-    crawl = 0.5 * params.held_progress_m / params.held_window_s
-    verdicts = ["shield_stop" if k % 10 == 0 else "shield_slow" for k in range(100)]
-    checker = ProgressChecker(params)
-    stuck = [checker.update(crawl * k * TICK, 0.0, k * TICK, v) for k, v in enumerate(verdicts)]
-    assert stuck.index(True) * TICK == pytest.approx(params.progress_timeout_s)
 
 
 def test_a_robot_that_never_moves_gets_every_recovery_in_order_then_is_aborted_with_the_reason():
