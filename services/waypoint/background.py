@@ -10,10 +10,10 @@ a robot with a new goal stands still (its plan is pending) until its plan arrive
 a tick later; a robot being replanned keeps following its current plan meanwhile.
 
 Each robot has at most one request outstanding: a newer one (a new goal, a replan)
-supersedes it, and an answer to a superseded request is dropped. If the planner process
-dies, the next request starts a new one and sends it every outstanding request again.
-Nothing here is thread-safe except the answers the reader thread files: the worker's
-pipeline thread is the only caller.
+supersedes it, a superseded request not yet sent is not sent, and an answer to one is
+dropped. When the planner process dies (its end of the pipe closes, or a send fails),
+another is started and sent every outstanding request again, so no robot waits for an
+answer that cannot come.
 """
 
 from __future__ import annotations
