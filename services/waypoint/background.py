@@ -22,6 +22,7 @@ import contextlib
 import logging
 import multiprocessing
 import os
+import signal
 import threading
 import time
 from collections import deque
@@ -188,13 +189,14 @@ class BackgroundPlanner:
             time.sleep(max(0.0, self._started_at + RESTART_DELAY_S - time.monotonic()))
         self._started_at = time.monotonic()
         ours, theirs = _CONTEXT.Pipe()
-        self._process = _CONTEXT.Process(
+        process = _CONTEXT.Process(
             target=_serve_plans,
             args=(theirs, self._static_map, self._params),
             name="planner",
             daemon=True,
         )
-        self._process.start()
+        process.start()
+        self._process = process  # only once started: `close` may join it from another thread
         theirs.close()
         with self._lock:
             self._unsent = deque(self._outstanding.values())
@@ -228,6 +230,11 @@ def _serve_plans(
     conn: Connection, static_map: OccupancyGrid | None, params: GlobalPlannerParams
 ) -> None:
     """The planner process: answer requests in order until the worker's end closes."""
+    # A signal to the worker's process group (Ctrl-C, a supervisor's SIGTERM) is the
+    # worker's to act on: this process ends when the worker closes its end of the pipe,
+    # or dies, and is not restarted while the worker shuts down.
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
     os.nice(PLANNER_NICENESS)
     planner = GlobalPlanner(static_map, params)
     while True:
