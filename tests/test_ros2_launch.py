@@ -166,12 +166,17 @@ def test_the_generated_interfaces_are_built_once_from_their_definitions():
 class Lifecycle:
     """A lifecycle manager's view of one node: its change_state and get_state services."""
 
+    # DDS discovery of the node's services: at once on an idle machine, but it took over
+    # 5 s once in CI's first minute (three test workers starting on two cores). Waiting
+    # longer costs nothing when they are there sooner.
+    DISCOVERY_S = 20.0
+
     def __init__(self, node, target: str = "sacp_agent") -> None:
         self.node = node
         self._change = node.create_client(ChangeState, f"/{target}/change_state")
         self._get = node.create_client(GetState, f"/{target}/get_state")
-        assert self._change.wait_for_service(timeout_sec=5.0)
-        assert self._get.wait_for_service(timeout_sec=5.0)
+        assert self._change.wait_for_service(timeout_sec=self.DISCOVERY_S)
+        assert self._get.wait_for_service(timeout_sec=self.DISCOVERY_S)
 
     # A service's first answers can be lost while DDS still matches the reply's path (the
     # request path, which wait_for_service checks, matched first): ask again after a while.
