@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -175,17 +176,23 @@ def test_goals_in_another_frame_are_transformed_or_refused_with_a_clear_error():
             msg.pose.orientation = convert.quaternion_of(0.0)
             return msg
 
-        goals.publish(goal("elsewhere", 3.0, 1.0))
-
-        def refused() -> bool:
-            return any(
+        def refusals() -> int:
+            return sum(
                 m.name == "sacp_agent" and "goal refused" in m.msg and "'elsewhere'" in m.msg
                 for m in logs
             )
 
-        assert wait_until(refused, deadline()), [m.msg for m in logs]
+        # Sent again each second until one is refused: a first sample can be lost while DDS
+        # still matches the agent's reader (it was, once, in CI's busiest minute).
+        sent, end = 0, deadline()
+        while refusals() == 0 and time.monotonic() < end:
+            goals.publish(goal("elsewhere", 3.0, 1.0))
+            sent += 1
+            wait_until(lambda: refusals() > 0, min(end, time.monotonic() + 1.0))
+        assert refusals() > 0, [m.msg for m in logs]
         assert driver.goal() is None, "a goal TF cannot place is not used"
-        assert sum("goal refused" in m.msg for m in logs) == 1, "one error per goal sent"
+        refused = sum("goal refused" in m.msg for m in logs)
+        assert 1 <= refused <= sent, "one error per goal sent, never more"
 
         # map -> odom known: a goal in map is carried into odom, where the edge plans.
         broadcaster = TfBroadcaster(node, "map", "odom", Pose2D(1.0, 0.0, 0.0))
