@@ -10,7 +10,12 @@ import numpy as np
 from skimage.graph import MCP_Geometric
 
 from common.costmap import INSCRIBED, UNKNOWN
+from common.geometry import distance_and_bearing
 
+# How far along a plan, past its point nearest the robot, the plan's direction is taken
+# (plan_bearing), m: beyond the robot's own half length, near enough that a tight turn's
+# corner does not cut the way on.
+PLAN_LOOKAHEAD_M = 0.5
 NEUTRAL_COST = 50.0  # NavFn's cost of a free cell
 COST_FACTOR = 0.8  # NavFn's weight of the costmap value
 
@@ -83,3 +88,19 @@ def point_along(points_xy: np.ndarray, distance: float) -> tuple[np.ndarray, int
     i = int(np.searchsorted(cum, distance, side="right"))
     frac = (distance - cum[i - 1]) / max(seg[i - 1], 1e-12)
     return points_xy[i - 1] + frac * (points_xy[i] - points_xy[i - 1]), i
+
+
+def plan_bearing(
+    path: np.ndarray, x: float, y: float, yaw: float, lookahead_m: float = PLAN_LOOKAHEAD_M
+) -> float | None:
+    """The direction the plan leads on from the robot at (x, y, yaw): the bearing, rad from
+    its heading in (-pi, pi], of the point `lookahead_m` along `path` past the path's point
+    nearest the robot. None for a path of fewer than two points, or one that ends on the
+    robot: no direction to send (VelocityCommand.plan_bearing)."""
+    points = np.asarray(path, dtype=np.float64)
+    if len(points) < 2:
+        return None
+    nearest = int(np.argmin(np.hypot(points[:, 0] - x, points[:, 1] - y)))
+    (tx, ty), _ = point_along(points[nearest:], lookahead_m)
+    distance, bearing = distance_and_bearing(x, y, yaw, float(tx), float(ty))
+    return None if distance < 1e-6 else bearing

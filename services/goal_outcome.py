@@ -36,11 +36,8 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import numpy as np
 from pydantic import BaseModel, Field, field_validator
 
-from common.geometry import distance_and_bearing
-from common.gridpath import point_along
 from common.messages import (
     RECOVERY_BEHAVIOURS,
     GoalOutcome,
@@ -68,10 +65,6 @@ RETRIED_PLAN_FAILURES = {
     GOAL_BLOCKED_NOW: "no plan: goal in an obstacle seen now",
 }
 EVENTS = ("stuck", "recoveries", "reached", "aborted", "cancelled")
-# How far along the plan, past its point nearest the robot, the plan's direction is taken
-# (plan_bearing), m: beyond the robot's own half length, near enough that a tight turn's
-# corner does not cut the way on.
-PLAN_LOOKAHEAD_M = 0.5
 
 
 class RecoveryParams(BaseModel):
@@ -503,19 +496,3 @@ def _blocked_by_the_map(waypoint_stage, waypoint: Waypoint, position) -> bool:
     if planner.static_map is None:
         return False
     return planner.plan(position, (waypoint.goal_x, waypoint.goal_y)).status == "goal_blocked"
-
-
-def plan_bearing(
-    path: np.ndarray, x: float, y: float, yaw: float, lookahead_m: float = PLAN_LOOKAHEAD_M
-) -> float | None:
-    """The direction the plan leads on from the robot at (x, y, yaw): the bearing, rad from
-    its heading in (-pi, pi], of the point `lookahead_m` along `path` past the path's point
-    nearest the robot. None for a path of fewer than two points, or one that ends on the
-    robot: no direction to send (VelocityCommand.plan_bearing)."""
-    points = np.asarray(path, dtype=np.float64)
-    if len(points) < 2:
-        return None
-    nearest = int(np.argmin(np.hypot(points[:, 0] - x, points[:, 1] - y)))
-    (tx, ty), _ = point_along(points[nearest:], lookahead_m)
-    distance, bearing = distance_and_bearing(x, y, yaw, float(tx), float(ty))
-    return None if distance < 1e-6 else bearing

@@ -11,9 +11,10 @@ import pytest
 
 from common.codec import decode, encode
 from common.grid import empty_grid
+from common.gridpath import plan_bearing
 from common.messages import RECOVERY_BEHAVIOURS, ROBOT_RECOVERIES, VelocityCommand, Waypoint
 from robot_agent.shield import SafetyShield
-from services.goal_outcome import GoalParams, GoalSupervisor, RecoveryParams, plan_bearing
+from services.goal_outcome import GoalParams, GoalSupervisor, RecoveryParams
 from services.inference.registry import make_planner
 from services.inference.stage import InferenceStage
 from services.progress import ProgressChecker, ProgressParams

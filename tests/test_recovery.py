@@ -21,6 +21,7 @@ from common.codec import decode
 from common.config import AgentZenohSettings, ZenohSettings
 from common.geometry import to_robot_frame
 from common.grid import OccupancyGrid, empty_grid, save_map
+from common.gridpath import plan_bearing
 from common.messages import GoalResult, Odometry, Status, VelocityCommand
 from common.robot import DriveLimits, LidarParams
 from common.transport import open_session_retrying
@@ -31,7 +32,7 @@ from robot_agent.shield import HELD_FRACTION, SafetyShield, planner_verdict
 from sacplanner.cli import main
 from sacplanner.commands.health import query_health
 from services.edge import EdgeSettings
-from services.goal_outcome import GoalParams, plan_bearing
+from services.goal_outcome import GoalParams
 from services.progress import ProgressParams
 from sim.driver import SimWorld
 from sim.shapes import border_walls, fill_box

@@ -14,10 +14,11 @@ from collections.abc import Callable
 
 import numpy as np
 
+from common.gridpath import plan_bearing
 from common.messages import ROBOT_RECOVERIES, Waypoint
 from robot_agent.recovery import RecoveryMotion
 from robot_agent.shield import SafetyShield, planner_verdict
-from services.goal_outcome import GoalParams, GoalSupervisor, plan_bearing
+from services.goal_outcome import GoalParams, GoalSupervisor
 from training.env import PolarNavEnv
 
 ROBOT_ID = "eval"

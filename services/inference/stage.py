@@ -19,6 +19,7 @@ import time
 from collections.abc import Callable, Sequence
 
 from common.costmap import CostmapGrid
+from common.gridpath import plan_bearing
 from common.messages import (
     RECOVERY_PLANNER_PREFIX,
     ROBOT_RECOVERIES,
@@ -27,7 +28,6 @@ from common.messages import (
     VelocityCommand,
     Waypoint,
 )
-from services.goal_outcome import plan_bearing
 from services.inference.planners.base import LocalPlanner, PlannerInput, PlannerOutput
 
 log = logging.getLogger(__name__)
