@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 
 from pydantic import BaseModel, Field, field_validator
 
+from common.gridpath import plan_bearing
 from common.messages import (
     RECOVERY_BEHAVIOURS,
     GoalOutcome,
@@ -45,7 +46,7 @@ from common.messages import (
     ShieldVerdict,
     Waypoint,
 )
-from services.progress import ProgressChecker, ProgressParams
+from services.progress import TIME_TOLERANCE_S, ProgressChecker, ProgressParams
 
 log = logging.getLogger(__name__)
 
@@ -75,18 +76,35 @@ class RecoveryParams(BaseModel):
     )
     planner_orders: dict[str, list[str]] = Field(
         default_factory=lambda: {
-            "sac": ["turn_to_path", "sp_handoff", "back_off", "wait", "clear_and_replan"]
+            "sac": [
+                "turn_to_path",
+                "sp_handoff",
+                "back_off",
+                "turn_to_free",
+                "wait",
+                "clear_and_replan",
+            ]
         },
         description="A planner's own order instead of `order`. SAC's starts with turn_to_path, "
         "a several-point turn towards the plan's way on, which frees a policy wedged across a "
-        "tight turn that neither it, nor SP, nor a back-off gets out; then the SP planner, "
-        "for a policy asking again and again for a motion the shield refuses. DWA, its way "
+        "tight turn that neither it, nor SP, nor a back-off gets out (skipped for a robot "
+        "facing its plan: turn_to_path_min_rad); then the SP planner, for a policy asking "
+        "again and again for a motion the shield refuses, which also gets a robot creeping "
+        "through a gap on. DWA, its way "
         "blocked by a pedestrian that stopped, does better backing off and turning to free "
         "space: turned towards the plan it faces the pedestrian again (docs/results.md).",
     )
     back_off_s: float = Field(2.5, ge=0, description="Time given to back_off, s.")
     turn_to_free_s: float = Field(3.0, ge=0, description="Time given to turn_to_free, s.")
     turn_to_path_s: float = Field(3.0, ge=0, description="Time given to turn_to_path, s.")
+    turn_to_path_min_rad: float = Field(
+        math.pi / 4,
+        ge=0,
+        le=math.pi,
+        description="turn_to_path is tried only on a robot whose plan leads on more than this "
+        "off its heading (Nav2's rotation shim turns first past the same 0.785 rad); one "
+        "already facing its plan, creeping through a gap, gets the next recovery instead.",
+    )
     wait_s: float = Field(2.0, ge=0, description="Time to wait for a moving obstacle, s.")
     clear_and_replan_s: float = Field(
         0.0, ge=0, description="Time given to clear_and_replan (0: one tick), s."
@@ -162,7 +180,7 @@ class GoalParams(BaseModel):
         window, then for each recovery its own time and the retry window that judges it.
         The supervisor schedules every phase from the previous one's deadline, so a robot
         that never moves is aborted at the first tick at or after this bound (refused
-        commands only make it sooner). 47.5 s for SAC with the defaults, 37.5 s for DWA/SP."""
+        commands only make it sooner). 55.5 s for SAC with the defaults, 37.5 s for DWA/SP."""
         p = self.progress
         return p.progress_timeout_s + sum(
             self.recovery.duration(n) + p.retry_timeout_s
@@ -296,19 +314,22 @@ class GoalSupervisor:
         shield: ShieldVerdict,
         plan_status: str | None,
         planner: str,
+        heading: float | None = None,
     ) -> tuple[Waypoint, GoalResult | None]:
         """The waypoint to plan this tick on (with the recovery running, or the goal's end)
-        and the GoalResult to send now (None: nothing new, and not due)."""
+        and the GoalResult to send now (None: nothing new, and not due). ``heading``: the
+        robot's yaw, which tells whether it faces its plan (None: unknown, as if it did not)."""
         with self._lock:
-            return self._review(waypoint, position, shield, plan_status, planner)
+            return self._review(waypoint, position, shield, plan_status, planner, heading)
 
-    def _review(self, waypoint, position, shield, plan_status, planner):
+    def _review(self, waypoint, position, shield, plan_status, planner, heading):
         robot_id, t = waypoint.robot_id, waypoint.stamp
         followed = self._robots.get(robot_id)
         if followed is None or followed.goal_id != waypoint.goal_id:
             followed = self._follow(robot_id, waypoint.goal_id, position, t)
         if followed.outcome == "active":
-            self._advance(robot_id, followed, waypoint, position, t, shield, plan_status, planner)
+            pose = (position, heading)
+            self._advance(robot_id, followed, waypoint, pose, t, shield, plan_status, planner)
         update: dict = {"goal_outcome": followed.outcome}
         if followed.outcome == "active" and followed.recovery is not None:
             update["recovery"] = followed.recovery
@@ -325,8 +346,9 @@ class GoalSupervisor:
         return followed
 
     def _advance(
-        self, robot_id, followed: _Followed, waypoint, position, t, shield, plan_status, planner
+        self, robot_id, followed: _Followed, waypoint, pose, t, shield, plan_status, planner
     ) -> None:
+        position, heading = pose
         first, followed.first_tick = followed.first_tick, False
         if waypoint.goal_reached:
             self._end(robot_id, followed, "reached", "")
@@ -354,7 +376,7 @@ class GoalSupervisor:
             moved = math.dist(position, followed.recovery_from)
             if followed.recovery == "turn_to_path" and moved >= self.params.recovery.turn_done_m:
                 followed.recovery_until = min(followed.recovery_until, t)  # free: plan again
-            if t < followed.recovery_until:
+            if t < followed.recovery_until - TIME_TOLERANCE_S:
                 return
             log.info("robot %s: recovery %s ended", robot_id, followed.recovery)
             followed.recovery = None
@@ -370,18 +392,34 @@ class GoalSupervisor:
             self.counters["stuck"] += 1
             # Stuck since the window ran out, or now when refusals declared it sooner.
             since = min(t, followed.checker.deadline)
+            faces_plan = self._faces_plan(waypoint, position, heading)
             self._recover(
-                robot_id, followed, since, position, waypoint.plan_ok, plan_status, planner
+                robot_id, followed, since, position, waypoint, plan_status, planner, faces_plan
             )
 
+    def _faces_plan(self, waypoint: Waypoint, position, heading: float | None) -> bool:
+        """Whether the robot's plan leads on within `turn_to_path_min_rad` of its heading."""
+        if heading is None or not waypoint.plan_ok:
+            return False
+        bearing = plan_bearing(waypoint.path, position[0], position[1], heading)
+        return bearing is not None and abs(bearing) <= self.params.recovery.turn_to_path_min_rad
+
     def _recover(
-        self, robot_id, followed: _Followed, since, position, plan_ok, plan_status, planner
+        self,
+        robot_id,
+        followed: _Followed,
+        since,
+        position,
+        waypoint,
+        plan_status,
+        planner,
+        faces_plan,
     ) -> None:
         rp = self.params.recovery
-        name = self._next_recovery(followed, planner)
+        name = self._next_recovery(followed, planner, faces_plan)
         if name is None or followed.recoveries >= rp.max_recoveries:
             reason = f"stuck after {followed.recoveries} recoveries"
-            if not plan_ok:
+            if not waypoint.plan_ok:
                 reason += f", no plan ({plan_status})"
             self._end(robot_id, followed, "aborted", reason)
             return
@@ -431,13 +469,18 @@ class GoalSupervisor:
         if self._replan is not None:
             self._replan(robot_id)
 
-    def _next_recovery(self, followed: _Followed, planner: str) -> str | None:
+    def _next_recovery(self, followed: _Followed, planner: str, faces_plan: bool) -> str | None:
+        """The next recovery of the planner's order that applies: sp_handoff only for SAC
+        with SP loaded, turn_to_path only for a robot not facing its plan."""
         order = self.params.recovery.order_for(planner)
         while followed.next_index < len(order):
             name = order[followed.next_index]
             followed.next_index += 1
-            if name != "sp_handoff" or (planner == "sac" and self._has_sp):
-                return name
+            if name == "sp_handoff" and not (planner == "sac" and self._has_sp):
+                continue
+            if name == "turn_to_path" and faces_plan:
+                continue
+            return name
         return None
 
     def _end(self, robot_id: str, followed: _Followed, outcome: GoalOutcome, reason: str) -> None:
@@ -475,6 +518,7 @@ def review_goal(
     position: tuple[float, float],
     shield: ShieldVerdict,
     planner: str,
+    heading: float | None = None,
 ) -> tuple[Waypoint, GoalResult | None]:
     """`goals.review` of one tick, with the plan status of the robot's plan in the stage
     (a services.waypoint.stage.WaypointStage)."""
@@ -485,7 +529,7 @@ def review_goal(
         check = lambda: _blocked_by_the_map(waypoint_stage, waypoint, position)  # noqa: E731
         if not goals.blocked_by_map(robot_id, goal_id, check):
             status = GOAL_BLOCKED_NOW
-    return goals.review(waypoint, position, shield, status, planner)
+    return goals.review(waypoint, position, shield, status, planner, heading)
 
 
 def _blocked_by_the_map(waypoint_stage, waypoint: Waypoint, position) -> bool:

@@ -32,6 +32,10 @@ from pydantic import BaseModel, Field
 
 from common.messages import ShieldVerdict
 
+# Deadlines are sums of float durations, tick times products of a tick: a tick due at a
+# window's end must count as at it, not a rounding error before it.
+TIME_TOLERANCE_S = 1e-9
+
 
 class ProgressParams(BaseModel):
     min_progress_m: float = Field(
@@ -105,7 +109,7 @@ class ProgressChecker:
             self.progressed += 1
             return False
         return (
-            t - t0 >= self._timeout_s
+            t - t0 >= self._timeout_s - TIME_TOLERANCE_S
             or self.refused_ticks >= self.params.max_refused_ticks
             or self._held_back(x, y, t, shield)
         )
@@ -118,10 +122,13 @@ class ProgressChecker:
             return False
         self._held.append((x, y, t))
         window = self.params.held_window_s
-        while len(self._held) > 1 and t - self._held[1][2] >= window:
+        while len(self._held) > 1 and t - self._held[1][2] >= window - TIME_TOLERANCE_S:
             self._held.popleft()  # keep the newest pose at least a window old
         hx, hy, ht = self._held[0]
-        return t - ht >= window and math.hypot(x - hx, y - hy) < self.params.held_progress_m
+        return (
+            t - ht >= window - TIME_TOLERANCE_S
+            and math.hypot(x - hx, y - hy) < self.params.held_progress_m
+        )
 
     @property
     def deadline(self) -> float | None:
