@@ -38,7 +38,6 @@ from dataclasses import dataclass, field
 
 from pydantic import BaseModel, Field, field_validator
 
-from common.gridpath import plan_bearing
 from common.messages import (
     RECOVERY_BEHAVIOURS,
     GoalOutcome,
@@ -87,24 +86,16 @@ class RecoveryParams(BaseModel):
         },
         description="A planner's own order instead of `order`. SAC's starts with turn_to_path, "
         "a several-point turn towards the plan's way on, which frees a policy wedged across a "
-        "tight turn that neither it, nor SP, nor a back-off gets out (skipped for a robot "
-        "facing its plan: turn_to_path_min_rad); then the SP planner, for a policy asking "
-        "again and again for a motion the shield refuses, which also gets a robot creeping "
-        "through a gap on. DWA, its way "
+        "tight turn that neither it, nor SP, nor a back-off gets out; then the SP planner, "
+        "for a policy asking again and again for a motion the shield refuses; a back-off and "
+        "a turn to free space for a robot creeping into a gap too narrow for it, as in BARN "
+        "worlds 138 and 214. DWA, its way "
         "blocked by a pedestrian that stopped, does better backing off and turning to free "
         "space: turned towards the plan it faces the pedestrian again (docs/results.md).",
     )
     back_off_s: float = Field(2.5, ge=0, description="Time given to back_off, s.")
     turn_to_free_s: float = Field(3.0, ge=0, description="Time given to turn_to_free, s.")
     turn_to_path_s: float = Field(3.0, ge=0, description="Time given to turn_to_path, s.")
-    turn_to_path_min_rad: float = Field(
-        math.pi / 4,
-        ge=0,
-        le=math.pi,
-        description="turn_to_path is tried only on a robot whose plan leads on more than this "
-        "off its heading (Nav2's rotation shim turns first past the same 0.785 rad); one "
-        "already facing its plan, creeping through a gap, gets the next recovery instead.",
-    )
     wait_s: float = Field(2.0, ge=0, description="Time to wait for a moving obstacle, s.")
     clear_and_replan_s: float = Field(
         0.0, ge=0, description="Time given to clear_and_replan (0: one tick), s."
@@ -314,22 +305,19 @@ class GoalSupervisor:
         shield: ShieldVerdict,
         plan_status: str | None,
         planner: str,
-        heading: float | None = None,
     ) -> tuple[Waypoint, GoalResult | None]:
         """The waypoint to plan this tick on (with the recovery running, or the goal's end)
-        and the GoalResult to send now (None: nothing new, and not due). ``heading``: the
-        robot's yaw, which tells whether it faces its plan (None: unknown, as if it did not)."""
+        and the GoalResult to send now (None: nothing new, and not due)."""
         with self._lock:
-            return self._review(waypoint, position, shield, plan_status, planner, heading)
+            return self._review(waypoint, position, shield, plan_status, planner)
 
-    def _review(self, waypoint, position, shield, plan_status, planner, heading):
+    def _review(self, waypoint, position, shield, plan_status, planner):
         robot_id, t = waypoint.robot_id, waypoint.stamp
         followed = self._robots.get(robot_id)
         if followed is None or followed.goal_id != waypoint.goal_id:
             followed = self._follow(robot_id, waypoint.goal_id, position, t)
         if followed.outcome == "active":
-            pose = (position, heading)
-            self._advance(robot_id, followed, waypoint, pose, t, shield, plan_status, planner)
+            self._advance(robot_id, followed, waypoint, position, t, shield, plan_status, planner)
         update: dict = {"goal_outcome": followed.outcome}
         if followed.outcome == "active" and followed.recovery is not None:
             update["recovery"] = followed.recovery
@@ -346,9 +334,8 @@ class GoalSupervisor:
         return followed
 
     def _advance(
-        self, robot_id, followed: _Followed, waypoint, pose, t, shield, plan_status, planner
+        self, robot_id, followed: _Followed, waypoint, position, t, shield, plan_status, planner
     ) -> None:
-        position, heading = pose
         first, followed.first_tick = followed.first_tick, False
         if waypoint.goal_reached:
             self._end(robot_id, followed, "reached", "")
@@ -392,34 +379,18 @@ class GoalSupervisor:
             self.counters["stuck"] += 1
             # Stuck since the window ran out, or now when refusals declared it sooner.
             since = min(t, followed.checker.deadline)
-            faces_plan = self._faces_plan(waypoint, position, heading)
             self._recover(
-                robot_id, followed, since, position, waypoint, plan_status, planner, faces_plan
+                robot_id, followed, since, position, waypoint.plan_ok, plan_status, planner
             )
 
-    def _faces_plan(self, waypoint: Waypoint, position, heading: float | None) -> bool:
-        """Whether the robot's plan leads on within `turn_to_path_min_rad` of its heading."""
-        if heading is None or not waypoint.plan_ok:
-            return False
-        bearing = plan_bearing(waypoint.path, position[0], position[1], heading)
-        return bearing is not None and abs(bearing) <= self.params.recovery.turn_to_path_min_rad
-
     def _recover(
-        self,
-        robot_id,
-        followed: _Followed,
-        since,
-        position,
-        waypoint,
-        plan_status,
-        planner,
-        faces_plan,
+        self, robot_id, followed: _Followed, since, position, plan_ok, plan_status, planner
     ) -> None:
         rp = self.params.recovery
-        name = self._next_recovery(followed, planner, faces_plan)
+        name = self._next_recovery(followed, planner)
         if name is None or followed.recoveries >= rp.max_recoveries:
             reason = f"stuck after {followed.recoveries} recoveries"
-            if not waypoint.plan_ok:
+            if not plan_ok:
                 reason += f", no plan ({plan_status})"
             self._end(robot_id, followed, "aborted", reason)
             return
@@ -469,18 +440,13 @@ class GoalSupervisor:
         if self._replan is not None:
             self._replan(robot_id)
 
-    def _next_recovery(self, followed: _Followed, planner: str, faces_plan: bool) -> str | None:
-        """The next recovery of the planner's order that applies: sp_handoff only for SAC
-        with SP loaded, turn_to_path only for a robot not facing its plan."""
+    def _next_recovery(self, followed: _Followed, planner: str) -> str | None:
         order = self.params.recovery.order_for(planner)
         while followed.next_index < len(order):
             name = order[followed.next_index]
             followed.next_index += 1
-            if name == "sp_handoff" and not (planner == "sac" and self._has_sp):
-                continue
-            if name == "turn_to_path" and faces_plan:
-                continue
-            return name
+            if name != "sp_handoff" or (planner == "sac" and self._has_sp):
+                return name
         return None
 
     def _end(self, robot_id: str, followed: _Followed, outcome: GoalOutcome, reason: str) -> None:
@@ -518,7 +484,6 @@ def review_goal(
     position: tuple[float, float],
     shield: ShieldVerdict,
     planner: str,
-    heading: float | None = None,
 ) -> tuple[Waypoint, GoalResult | None]:
     """`goals.review` of one tick, with the plan status of the robot's plan in the stage
     (a services.waypoint.stage.WaypointStage)."""
@@ -529,7 +494,7 @@ def review_goal(
         check = lambda: _blocked_by_the_map(waypoint_stage, waypoint, position)  # noqa: E731
         if not goals.blocked_by_map(robot_id, goal_id, check):
             status = GOAL_BLOCKED_NOW
-    return goals.review(waypoint, position, shield, status, planner, heading)
+    return goals.review(waypoint, position, shield, status, planner)
 
 
 def _blocked_by_the_map(waypoint_stage, waypoint: Waypoint, position) -> bool:

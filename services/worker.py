@@ -281,7 +281,6 @@ class PipelineWorker(ZenohService):
             (odometry.x, odometry.y),
             odometry.shield,
             planner,
-            heading=odometry.yaw,
         )
         if result is not None:
             self._results_due[robot_id] = result

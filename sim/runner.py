@@ -219,7 +219,6 @@ class ClosedLoop:
                     (odom.x, odom.y),
                     odom.shield,
                     self.planner.name,
-                    heading=odom.yaw,
                 )
                 res.recoveries = self.goals.history(ROBOT_ID)
                 if waypoint.goal_outcome == "aborted":

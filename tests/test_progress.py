@@ -133,25 +133,6 @@ def test_a_robot_that_never_moves_gets_every_recovery_in_order_then_is_aborted_w
     assert first * TICK == pytest.approx(ProgressParams().progress_timeout_s)
 
 
-@pytest.mark.parametrize(
-    ("heading", "first"),
-    [(0.0, "sp_handoff"), (0.5, "sp_handoff"), (1.2, "turn_to_path"), (math.pi, "turn_to_path")],
-)
-def test_turn_to_path_is_given_only_to_a_robot_not_facing_its_plan(heading, first):
-    # The plan leads east (+x) from the robot at the origin; pi/4 is the default threshold.
-    path = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]], np.float32)
-    supervisor = GoalSupervisor()
-    for seq in range(200):
-        supervisor.review(waypoint(seq, path=path), (0.0, 0.0), "clear", "ok", "sac", heading)
-    history = supervisor.history("r1")
-    assert history[0] == first
-    # Facing it or not, the rest of SAC's order follows in turn.
-    rest = [n for n in RecoveryParams().order_for("sac") if n != "turn_to_path"]
-    assert [n for n in history if n != "turn_to_path"] == rest[
-        : len(history) - (first != "sp_handoff")
-    ]
-
-
 def first_abort(supervisor, planner: str, shield: str = "clear", ticks: int = 2000):
     """Robot time of the tick a goal that never moves is aborted at, and its GoalResult."""
     for seq in range(ticks):

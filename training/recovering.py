@@ -41,9 +41,7 @@ class _Robot:
         t = env.steps * env.params.dt
         pose = (env.robot.x, env.robot.y, env.robot.yaw)
         scan = env.lidar.params.to_laserscan(ROBOT_ID, env.steps, t, env.last_ranges)
-        waypoint, _ = self.goals.review(
-            self._waypoint(env, t), pose[:2], self.verdict, "ok", "sac", heading=pose[2]
-        )
+        waypoint, _ = self.goals.review(self._waypoint(env, t), pose[:2], self.verdict, "ok", "sac")
         if waypoint.goal_outcome == "aborted":
             v, w = 0.0, 0.0
         elif waypoint.recovery in ROBOT_RECOVERIES:

@@ -106,9 +106,7 @@ class WaypointService(ZenohService):
             self.counters.count("no_goal")
             return
         position = (costmap.robot_x, costmap.robot_y)
-        waypoint, result = review_goal(
-            self.outcomes, self.stage, waypoint, position, shield, "sac", costmap.robot_yaw
-        )
+        waypoint, result = review_goal(self.outcomes, self.stage, waypoint, position, shield, "sac")
         self.publish(costmap.robot_id, Topic.WAYPOINT, waypoint, STAGE_QOS)
         if result is not None:  # after the waypoint: the verdict is not on the command's path
             self.publish(costmap.robot_id, Topic.GOAL_RESULT, result, COMMAND_QOS)
