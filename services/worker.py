@@ -65,6 +65,7 @@ class PipelineWorker(ZenohService):
         "planned",
         "moved_away",
         "refused",
+        "refused_unheard",
         "released",
     )
 
@@ -94,6 +95,7 @@ class PipelineWorker(ZenohService):
         self._goals: dict[str, Goal] = {}
         self._served: set[str] = set()  # robots whose pipeline state this worker holds
         self._results_due: dict[str, GoalResult] = {}  # sent after the tick's command
+        self._refused_at: dict[str, float] = {}  # robot -> when its last Refusal was sent
         self.goals = GoalSupervisor(
             settings.goals,
             clear_obstacles=costmap.forget,
@@ -105,8 +107,9 @@ class PipelineWorker(ZenohService):
 
     def declare_inputs(self) -> None:
         self._declared.append(self.membership.watch(self.session, self.prefix))
-        # Every worker hears every robot's ticks: only its own share is decoded.
-        self.subscribe(Topic.ODOM, Odometry, self._on_odometry, wants=self.membership.owns)
+        # Every worker hears every robot's ticks: only its own share is decoded, and of a
+        # refused robot only the tick its next Refusal answers.
+        self.subscribe(Topic.ODOM, Odometry, self._on_odometry, wants=self._hears)
         self.subscribe(Topic.SCAN, LaserScan, self._on_scan, wants=self._serves)
         self.subscribe(Topic.GOAL, Goal, self._on_goal)
         self.subscribe(Topic.CANCEL, GoalCancel, lambda rid, c: self.goals.cancel(rid, c.goal_id))
@@ -115,6 +118,7 @@ class PipelineWorker(ZenohService):
 
     def forget_robot(self, robot_id: str) -> None:
         self._drop_pipeline(robot_id)
+        self._refused_at.pop(robot_id, None)
         self.admission.release(robot_id)
         self.membership.forget(robot_id)
         self.inference_stage.forget(robot_id)
@@ -155,6 +159,23 @@ class PipelineWorker(ZenohService):
         if self.membership.owns(robot_id):
             self._queue(robot_id, self._pairs.add_second(robot_id, scan.seq, scan))
 
+    def _hears(self, robot_id: str) -> bool:
+        """Is this robot's odometry worth decoding: its own, and admitted, or room for it, or
+        its refusal due again (one per `retry_after_s`, which the Refusal tells it: the
+        robot stays stopped and `edge_full` in between, as no command comes)?"""
+        if not self.membership.owns(robot_id):
+            return False
+        if self.admission.would_admit(robot_id):
+            return True
+        refused_at = self._refused_at.get(robot_id)
+        if (
+            refused_at is None
+            or time.monotonic() - refused_at >= self.admission.params.retry_after_s
+        ):
+            return True
+        self.counters.count("refused_unheard")
+        return False
+
     def _serves(self, robot_id: str) -> bool:
         """Would this worker plan this robot's ticks now (its own, and admitted or room)?"""
         return self.membership.owns(robot_id) and self.admission.would_admit(robot_id)
@@ -180,6 +201,7 @@ class PipelineWorker(ZenohService):
             retry_after_s=self.admission.params.retry_after_s,
         )
         self.publish(odometry.robot_id, Topic.REFUSAL, refusal, COMMAND_QOS)
+        self._refused_at[odometry.robot_id] = time.monotonic()
         self.counters.count("refused")
 
     # --- ownership -------------------------------------------------------------------------

@@ -330,10 +330,15 @@ def test_a_full_worker_refuses_the_robots_beyond_its_capacity_and_keeps_the_othe
         assert wait_for(lambda: len(served()) == 3 and len(refused()) == 3, 20.0)
         assert served() == set(worker.admission.admitted)
         starts = {r: world.robot(r).pose for r in refused()}
-        time.sleep(1.0)  # a second of refusals: the refused robots stand
+        before = {r: agents[r].metrics.refusals for r in refused()}
+        unheard = worker.counters.snapshot()["refused_unheard"]
+        time.sleep(2.0)  # two retry periods: one refusal each, the ticks between not decoded
         for r in refused():
-            assert agents[r].metrics.accepted == 0 and agents[r].metrics.refusals >= 3
+            assert agents[r].state == "edge_full" and agents[r].metrics.accepted == 0
+            assert 1 <= agents[r].metrics.refusals - before[r] <= 3
             assert world.robot(r).pose == starts[r]
+        # 5 Hz ticks, about 2 refused a second: the rest of the refused robots' ticks unheard.
+        assert worker.counters.snapshot()["refused_unheard"] - unheard >= 3 * 6
         for r in served():  # fresh answers; any late one (a loaded machine) dropped, not applied
             ages = list(agents[r].metrics.latencies)
             late = sum(age > settings.max_command_age for age in ages)

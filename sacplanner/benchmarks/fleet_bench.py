@@ -259,7 +259,14 @@ def worker_healths(session) -> dict[str, dict[str, Any]]:
 
 # A worker's counts of the ticks it did not plan (services.worker), shown per window: where
 # the unanswered ticks of a fleet went.
-NOT_PLANNED = ("dropped_stale", "dropped_late", "unpaired", "refused", "released")
+NOT_PLANNED = (
+    "dropped_stale",
+    "dropped_late",
+    "unpaired",
+    "refused",
+    "refused_unheard",
+    "released",
+)
 
 
 def worker_figures(before: dict[str, dict], after: dict[str, dict]) -> list[dict[str, Any]]:
