@@ -123,6 +123,11 @@ def inflate(lethal: np.ndarray, params: CostmapParams) -> np.ndarray:
     if not lethal.any():
         return np.zeros(lethal.shape, np.uint8)
     free = np.ascontiguousarray(~lethal).view(np.uint8)  # 1 off the obstacles, 0 on them
+    return _inflate_free(free, params)
+
+
+def _inflate_free(free: np.ndarray, params: CostmapParams) -> np.ndarray:
+    """`inflate` of the uint8 mask that is 1 off the obstacles and 0 on them (one at least)."""
     dist = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)  # exact, in cells
     table = _inflation_table(
         params.resolution,
@@ -130,25 +135,29 @@ def inflate(lethal: np.ndarray, params: CostmapParams) -> np.ndarray:
         params.inflation_radius,
         params.cost_scaling_factor,
     )
-    steps = np.minimum(dist * _LUT_STEPS, len(table) - 1, out=dist)
-    if len(table) <= 256:  # the usual case: an 8-bit index, one table lookup in OpenCV
-        cost = cv2.LUT(steps.astype(np.uint8), _lut256(table))
-    else:
-        cost = table[steps.astype(np.int32)]
-    cost[lethal] = LETHAL
+    steps = np.multiply(dist, _LUT_STEPS, out=dist)
+    np.minimum(steps, len(table) - 1, out=steps)
+    if len(table) <= 256:
+        # The usual case: an 8-bit index, one table lookup in OpenCV. Distance 0 is an
+        # obstacle cell (any other is 1 cell or more), so the table's first entry is LETHAL.
+        return cv2.LUT(steps.astype(np.uint8), _lut256(table, lethal_first=True))
+    cost = table[steps.astype(np.int32)]
+    cost[free == 0] = LETHAL
     return cost
 
 
 @lru_cache(maxsize=16)
-def _lut256_cached(table_bytes: bytes) -> np.ndarray:
+def _lut256_cached(table_bytes: bytes, lethal_first: bool) -> np.ndarray:
     lut = np.zeros(256, np.uint8)
     lut[: len(table_bytes)] = np.frombuffer(table_bytes, np.uint8)
+    if lethal_first:
+        lut[0] = LETHAL
     return lut
 
 
-def _lut256(table: np.ndarray) -> np.ndarray:
-    """`table` padded to the 256 entries cv2.LUT takes."""
-    return _lut256_cached(table.tobytes())
+def _lut256(table: np.ndarray, lethal_first: bool = False) -> np.ndarray:
+    """`table` padded to the 256 entries cv2.LUT takes (`lethal_first`: entry 0 LETHAL)."""
+    return _lut256_cached(table.tobytes(), lethal_first)
 
 
 _SHIFT = 4  # fixed-point bits for sub-cell polygon vertices
@@ -279,6 +288,15 @@ class LayeredCostmap:
         return crop_window(self._static_costs, ox, oy, self.rows, self.cols, fill=self._unseen)
 
     def master(self) -> CostmapGrid:
+        ox, oy = self.origin
+        if self.static_map is None and not self.params.track_unknown_space:
+            # The obstacle layer alone, and it holds only FREE and LETHAL cells.
+            free = (self._obstacle != LETHAL).view(np.uint8)
+            if free.all():
+                cost = np.zeros(free.shape, np.uint8)
+            else:
+                cost = _inflate_free(free, self.params)
+            return CostmapGrid(cost, self.params.resolution, ox, oy)
         static = self.static_layer()
         lethal = (static == LETHAL) | (self._obstacle == LETHAL)
         cost = inflate(lethal, self.params)
@@ -289,5 +307,4 @@ class LayeredCostmap:
             unknown &= static == UNKNOWN
         unknown &= cost < INSCRIBED  # inflation overrides unknown only from inscribed up
         cost[unknown] = UNKNOWN
-        ox, oy = self.origin
         return CostmapGrid(cost, self.params.resolution, ox, oy)
