@@ -5,10 +5,8 @@ drops every stale command); refusing the robots beyond capacity keeps the others
 
 A worker's capacity is `max_robots` when set, else what its measured cost per tick allows:
 `utilisation` of a tick period (`tick_period_s`, the robots' scan period) divided by the
-cost, the wall time from taking a batch of ticks to sending its commands per tick, or the
-process's CPU time per tick where that is more (the samples of every robot it hears,
-refused ones' included, cost CPU outside the batches), over the recent batches
-(`COST_MEMORY_BATCHES`, exponentially forgotten). That is the cost at
+cost, the wall time from taking a batch of ticks to sending its commands per tick, over
+the recent batches (`COST_MEMORY_BATCHES`, exponentially forgotten). That is the cost at
 the current load: a batch's forward pass has a fixed part, shared by more ticks as the
 load grows, so the capacity rises with the robots admitted until the worker spends
 `utilisation` of its time on them, and no further: a worker near 100% busy answers late
@@ -19,11 +17,10 @@ Robots are admitted first come, first served. When the capacity falls clearly be
 robots admitted (by more than `RELEASE_MARGIN`: the cost rose), the ones admitted last are
 released first, so the robots that were served keep being served; a smaller dip only stops
 new admissions, so a cost that wavers around the capacity does not make the last robots
-come and go. A refused robot is told so once per `retry_after_s` (a `Refusal` on its
-`refusal` key; a worker decides at the tick's odometry, never decodes the scan of a robot
-it refused, nor its odometry until the next refusal is due: services.worker) and its
-ticks keep asking: a slot freed (a robot left or moved to another worker) goes to the
-next robot whose tick comes.
+come and go. A refused robot is told so at each of its ticks (a `Refusal` on its
+`refusal` key, with `retry_after_s`; a worker decides at the tick's odometry and does not
+decode the scan of a robot it refused) and asked again at each of them: a slot freed (a
+robot left or moved to another worker) goes to the next robot that asks.
 """
 
 from __future__ import annotations
@@ -36,7 +33,7 @@ from pydantic import BaseModel, Field
 from common.robot import CONTROL_PERIOD_S
 
 COST_MEMORY_BATCHES = 100.0  # batches the cost remembers (exponential forgetting)
-RELEASE_MARGIN = 0.15  # admitted robots are released only beyond capacity * (1 + this)
+RELEASE_MARGIN = 0.05  # admitted robots are released only beyond capacity * (1 + this)
 
 
 class AdmissionParams(BaseModel):
@@ -46,7 +43,7 @@ class AdmissionParams(BaseModel):
         None, ge=1, description="Robots one worker serves at most (None: from its measured cost)."
     )
     utilisation: float = Field(
-        0.9, gt=0, le=1, description="Share of a tick period a worker may spend computing."
+        0.8, gt=0, le=1, description="Share of a tick period a worker may spend computing."
     )
     tick_period_s: float = Field(
         CONTROL_PERIOD_S, gt=0, description="The robots' scan period, s: each needs one answer."
@@ -65,7 +62,6 @@ class Admission:
         self._admitted: dict[str, None] = {}  # insertion-ordered set
         self._keep = 1.0 - 1.0 / COST_MEMORY_BATCHES
         self._batch_s = 0.0  # recent batches' wall time, exponentially weighted
-        self._cpu_s = 0.0  # the process's CPU time over the same batches, likewise
         self._ticks = 0.0  # and their ticks
 
     @property
@@ -109,16 +105,13 @@ class Admission:
         with self._lock:
             self._admitted.pop(robot_id, None)
 
-    def record_cost(self, seconds: float, robots: int, cpu_s: float = 0.0) -> list[str]:
-        """Account one batch of `robots` ticks that took `seconds`, the process having spent
-        `cpu_s` of CPU since the batch before (every thread: the ticks' delivery, refusals,
-        replies); the robots released because the capacity fell below the robots admitted,
-        last admitted first."""
+    def record_cost(self, seconds: float, robots: int) -> list[str]:
+        """Account one batch of `robots` ticks that took `seconds`; the robots released
+        because the capacity fell below the robots admitted, last admitted first."""
         if robots <= 0:
             return []
         with self._lock:
             self._batch_s = self._keep * self._batch_s + seconds
-            self._cpu_s = self._keep * self._cpu_s + cpu_s
             self._ticks = self._keep * self._ticks + robots
             capacity = self._capacity()
             if capacity is None or len(self._admitted) <= capacity * (1.0 + RELEASE_MARGIN):
@@ -129,12 +122,7 @@ class Admission:
             return released
 
     def _cost(self) -> float | None:
-        """Per tick: the batches' wall time or, where more, the process's CPU time. The
-        wall time misses what other threads do between batches (receiving every robot's
-        samples, refused robots' included); the CPU time misses a core shared with others."""
-        if self._ticks <= 0.0:
-            return None
-        return max(self._batch_s, self._cpu_s) / self._ticks
+        return self._batch_s / self._ticks if self._ticks > 0.0 else None
 
     def _capacity(self) -> int | None:
         p = self.params

@@ -96,7 +96,6 @@ class PipelineWorker(ZenohService):
         self._served: set[str] = set()  # robots whose pipeline state this worker holds
         self._results_due: dict[str, GoalResult] = {}  # sent after the tick's command
         self._refused_at: dict[str, float] = {}  # robot -> when its last Refusal was sent
-        self._last_batch: tuple[float, float] | None = None  # its end: monotonic, CPU time
         self.goals = GoalSupervisor(
             settings.goals,
             clear_obstacles=costmap.forget,
@@ -236,7 +235,7 @@ class PipelineWorker(ZenohService):
         ready = self._ticks.take(self.max_batch)
         if not ready:
             return
-        started, cpu_started = time.monotonic(), time.process_time()
+        started = time.monotonic()
         with self.stage_lock:
             pairs: list[Pair] = []
             prepared = 0
@@ -245,9 +244,7 @@ class PipelineWorker(ZenohService):
                 ready = self._gather_more(started, len(pairs))
             if pairs:
                 self._plan_and_send(pairs)
-        released = self.admission.record_cost(
-            time.monotonic() - started, prepared, self._batch_cpu_s(started, cpu_started)
-        )
+        released = self.admission.record_cost(time.monotonic() - started, prepared)
         for robot_id in released:
             self._ticks.discard(robot_id)
         self.counters.count("released", len(released))
@@ -263,16 +260,6 @@ class PipelineWorker(ZenohService):
                 prepared += 1
                 self.guarded(robot_id, self._prepare, odometry, scan, pairs)
         return prepared
-
-    def _batch_cpu_s(self, started: float, cpu_started: float) -> float:
-        """The process's CPU time for this batch's ticks: since the batch before where that
-        ended less than a tick period before this one began (the worker is busy, and what its
-        other threads did meanwhile, receiving samples, refusing, went to these ticks); else
-        during this batch only (a worker that waited would charge its idle chores)."""
-        now, cpu_now = time.monotonic(), time.process_time()
-        last, self._last_batch = self._last_batch, (now, cpu_now)
-        busy = last is not None and started - last[0] < self.admission.params.tick_period_s
-        return cpu_now - (last[1] if busy else cpu_started)
 
     def _gather_more(self, started: float, batched: int) -> list:
         """The ticks that became ready meanwhile, to share this batch's forward pass: none

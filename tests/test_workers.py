@@ -27,7 +27,7 @@ from common.transport import open_session, open_session_retrying, run_router
 from robot_agent.agent import AgentSettings, RobotAgent
 from sacplanner.cli import main as cli_main
 from sacplanner.commands.health import pipeline_names
-from services.admission import RELEASE_MARGIN, Admission, AdmissionParams
+from services.admission import Admission, AdmissionParams
 from services.base import host_chunk
 from services.costmap.stage import CostmapStage
 from services.edge import SERVICE_NAMES, EdgeSettings, make_stages
@@ -294,20 +294,6 @@ def test_admission_counts_ticks_at_the_batches_they_came_in():
     assert admission.cost_s == pytest.approx(0.002) and admission.capacity == 80
 
 
-def test_admission_takes_the_processs_cpu_time_where_it_exceeds_the_batches_wall_time():
-    # Batches of 2 ms a tick, but the process spends 4 ms of CPU a tick (its threads receiving
-    # every robot's samples, refused ones' included): 0.16 s of a period holds 40, not 80.
-    admission = Admission(AdmissionParams(utilisation=0.8, tick_period_s=0.2))
-    for _ in range(50):
-        admission.record_cost(0.008, 4, cpu_s=0.016)
-    assert admission.cost_s == pytest.approx(0.004) and admission.capacity == 40
-    # CPU time below the wall time (a core shared with others): the wall time counts.
-    admission = Admission(AdmissionParams(utilisation=0.8, tick_period_s=0.2))
-    for _ in range(50):
-        admission.record_cost(0.008, 4, cpu_s=0.004)
-    assert admission.cost_s == pytest.approx(0.002) and admission.capacity == 80
-
-
 def test_a_cost_that_wavers_around_the_capacity_does_not_release_robots():
     admission = Admission(AdmissionParams(utilisation=0.8, tick_period_s=0.2))
     robots = [f"r{k}" for k in range(40)]
@@ -320,15 +306,11 @@ def test_a_cost_that_wavers_around_the_capacity_does_not_release_robots():
     assert admission.capacity == 39 and not admission.admit("new")
     assert admission.admitted == robots
     # Twice as dear: capacity 20; as the cost climbs, the robots admitted last go first.
-    chunks = [admission.record_cost(0.008, 1) for _ in range(400)]
-    chunks = [chunk for chunk in chunks if chunk]
-    kept = len(admission.admitted)  # what the release left, within its margin of 20
-    assert admission.capacity == 20 and 20 <= kept <= 20 * (1 + RELEASE_MARGIN)
-    assert admission.admitted == robots[:kept]
-    assert sorted(sum(chunks, [])) == sorted(robots[kept:]) and len(chunks) >= 2
-    # Each release takes robots admitted after every robot a later release takes.
-    order = [min(robots.index(r) for r in chunk) for chunk in chunks]
-    assert order == sorted(order, reverse=True) and robots[-1] in chunks[0]
+    released = []
+    for _ in range(400):
+        released += admission.record_cost(0.008, 1)
+    assert admission.capacity == 20 and admission.admitted == robots[:20]
+    assert sorted(released) == sorted(robots[20:]) and set(released[:2]) == set(robots[-2:])
 
 
 @pytest.mark.timeout(120)
