@@ -17,10 +17,11 @@ Robots are admitted first come, first served. When the capacity falls clearly be
 robots admitted (by more than `RELEASE_MARGIN`: the cost rose), the ones admitted last are
 released first, so the robots that were served keep being served; a smaller dip only stops
 new admissions, so a cost that wavers around the capacity does not make the last robots
-come and go. A refused robot is told so at each of its ticks (a `Refusal` on its
-`refusal` key, with `retry_after_s`; a worker decides at the tick's odometry and does not
-decode the scan of a robot it refused) and asked again at each of them: a slot freed (a
-robot left or moved to another worker) goes to the next robot that asks.
+come and go. A refused robot is told so once per `retry_after_s` (a `Refusal` on its
+`refusal` key; a worker decides at the tick's odometry, never decodes the scan of a robot
+it refused, nor its odometry until the next refusal is due: services.worker) and its
+ticks keep asking: a slot freed (a robot left or moved to another worker) goes to the
+next robot whose tick comes.
 """
 
 from __future__ import annotations
