@@ -82,16 +82,20 @@ class RecoveryParams(BaseModel):
                 "turn_to_free",
                 "wait",
                 "clear_and_replan",
-            ]
+            ],
+            "dwa": ["clear_and_replan", "back_off", "turn_to_free", "wait"],
         },
         description="A planner's own order instead of `order`. SAC's starts with turn_to_path, "
         "a several-point turn towards the plan's way on, which frees a policy wedged across a "
         "tight turn that neither it, nor SP, nor a back-off gets out; then the SP planner, "
         "for a policy asking again and again for a motion the shield refuses; a back-off and "
         "a turn to free space for a robot creeping into a gap too narrow for it, as in BARN "
-        "worlds 138 and 214. DWA, its way "
-        "blocked by a pedestrian that stopped, does better backing off and turning to free "
-        "space: turned towards the plan it faces the pedestrian again (docs/results.md).",
+        "worlds 138 and 214. DWA's starts with clear_and_replan, which leaves DWA driving "
+        "(as Nav2 clears the costmap before anything else): DWA creeping past an obstacle at "
+        "a few cm/s reads as stuck and frees itself in the retry window, where a back-off "
+        "would cost it seconds; then, its way blocked by a pedestrian that stopped, it backs "
+        "off and turns to free space (turned towards the plan it would face the pedestrian "
+        "again; docs/results.md).",
     )
     back_off_s: float = Field(2.5, ge=0, description="Time given to back_off, s.")
     turn_to_free_s: float = Field(3.0, ge=0, description="Time given to turn_to_free, s.")

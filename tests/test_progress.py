@@ -182,6 +182,7 @@ def test_sp_handoff_is_tried_only_for_the_sac_planner():
     for seq in range(600):
         supervisor.review(waypoint(seq), (0.0, 0.0), "clear", "ok", "dwa")
     assert supervisor.history("r1") == RecoveryParams().order_for("dwa")
+    assert supervisor.history("r1")[0] == "clear_and_replan"  # DWA keeps driving first
     assert "sp_handoff" not in supervisor.history("r1")
     assert supervisor.snapshot()["r1"]["reason"] == "stuck after 4 recoveries"
 
@@ -405,10 +406,17 @@ def test_a_robot_parked_facing_a_wall_is_stuck_recovers_and_reaches_its_goal_beh
     assert without.aborted == "timeout" and not without.reached  # it stands there for good
     result = run(GoalParams())
     assert result.reached and result.aborted is None and not result.collisions
-    assert result.recoveries[0] == "back_off"
-    # Stuck declared within the progress timeout: the shield's refusals counted at once.
+    params = GoalParams()
+    order = params.recoveries_for(planner)
+    assert result.recoveries == order[: len(result.recoveries)] and "back_off" in result.recoveries
+    # Stuck declared within the progress timeout (the shield's refusals counted at once), and
+    # each recovery before the back-off judged within its own time and retry window.
+    before = order[: order.index("back_off")]
+    bound = params.progress.progress_timeout_s + sum(
+        params.recovery.duration(n) + params.progress.retry_timeout_s for n in before
+    )
     moved_back = next(k for k in result.ticks if k.v_cmd < 0.0)
-    assert moved_back.t <= ProgressParams().progress_timeout_s + TICK + 1e-6
+    assert moved_back.t <= bound + TICK + 1e-6
     assert min(k.x for k in result.ticks) < scenario.start[0] - 0.2  # it backed off
 
 
