@@ -120,14 +120,14 @@ def _inflation_table(resolution: float, r_ins: float, r_inf: float, k: float) ->
 
 def inflate(lethal: np.ndarray, params: CostmapParams) -> np.ndarray:
     """Inflation costs (uint8) for a boolean lethal mask, as costmap_2d's inflation layer."""
-    if not lethal.any():
-        return np.zeros(lethal.shape, np.uint8)
     free = np.ascontiguousarray(~lethal).view(np.uint8)  # 1 off the obstacles, 0 on them
     return _inflate_free(free, params)
 
 
 def _inflate_free(free: np.ndarray, params: CostmapParams) -> np.ndarray:
-    """`inflate` of the uint8 mask that is 1 off the obstacles and 0 on them (one at least)."""
+    """`inflate` of the uint8 mask that is 1 off the obstacles and 0 on them."""
+    if free.all():
+        return np.zeros(free.shape, np.uint8)
     dist = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)  # exact, in cells
     table = _inflation_table(
         params.resolution,
@@ -140,24 +140,23 @@ def _inflate_free(free: np.ndarray, params: CostmapParams) -> np.ndarray:
     if len(table) <= 256:
         # The usual case: an 8-bit index, one table lookup in OpenCV. Distance 0 is an
         # obstacle cell (any other is 1 cell or more), so the table's first entry is LETHAL.
-        return cv2.LUT(steps.astype(np.uint8), _lut256(table, lethal_first=True))
+        return cv2.LUT(steps.astype(np.uint8), _lut256(table))
     cost = table[steps.astype(np.int32)]
     cost[free == 0] = LETHAL
     return cost
 
 
 @lru_cache(maxsize=16)
-def _lut256_cached(table_bytes: bytes, lethal_first: bool) -> np.ndarray:
+def _lut256_cached(table_bytes: bytes) -> np.ndarray:
     lut = np.zeros(256, np.uint8)
     lut[: len(table_bytes)] = np.frombuffer(table_bytes, np.uint8)
-    if lethal_first:
-        lut[0] = LETHAL
+    lut[0] = LETHAL  # distance 0: the obstacle cell itself
     return lut
 
 
-def _lut256(table: np.ndarray, lethal_first: bool = False) -> np.ndarray:
-    """`table` padded to the 256 entries cv2.LUT takes (`lethal_first`: entry 0 LETHAL)."""
-    return _lut256_cached(table.tobytes(), lethal_first)
+def _lut256(table: np.ndarray) -> np.ndarray:
+    """`table` padded to the 256 entries cv2.LUT takes, entry 0 (an obstacle cell) LETHAL."""
+    return _lut256_cached(table.tobytes())
 
 
 _SHIFT = 4  # fixed-point bits for sub-cell polygon vertices
@@ -292,11 +291,7 @@ class LayeredCostmap:
         if self.static_map is None and not self.params.track_unknown_space:
             # The obstacle layer alone, and it holds only FREE and LETHAL cells.
             free = (self._obstacle != LETHAL).view(np.uint8)
-            if free.all():
-                cost = np.zeros(free.shape, np.uint8)
-            else:
-                cost = _inflate_free(free, self.params)
-            return CostmapGrid(cost, self.params.resolution, ox, oy)
+            return CostmapGrid(_inflate_free(free, self.params), self.params.resolution, ox, oy)
         static = self.static_layer()
         lethal = (static == LETHAL) | (self._obstacle == LETHAL)
         cost = inflate(lethal, self.params)
