@@ -150,13 +150,16 @@ def _distributed_commands(
             topic: session.declare_publisher(keys.robot_key(ROBOT, topic)).put
             for topic in (Topic.ODOM, Topic.SCAN, Topic.GOAL, Topic.PLANNER)
         }
-        # Until every service holds r1 as alive (goal, planner choice and tick 0's odometry
-        # received), nothing of tick 0 may reach a stage; re-sending them is harmless.
         odom0, choice = ticks[0][1], msgpack.packb({"planner": planner})
 
-        def primed() -> bool:
+        def intent() -> None:
+            """Goal and planner choice, re-sent before every tick as the agent does: a
+            service drops what comes before it has seen r1's token, so one copy may be lost."""
             put[Topic.GOAL](encode(goal))
             put[Topic.PLANNER](choice)
+
+        def primed() -> bool:  # until every service holds r1 as alive, no scan is sent
+            intent()
             put[Topic.ODOM](encode(odom0))
             seen = _robots_seen(session)
             return len(seen) == services and all(ROBOT in r for r in seen.values())
@@ -164,6 +167,7 @@ def _distributed_commands(
         assert wait_until(primed, time.monotonic() + WAIT_S)
         commands = []
         for scan, odom in ticks:
+            intent()
             if scan.seq:
                 put[Topic.ODOM](encode(odom))
             put[Topic.SCAN](encode(scan))
