@@ -80,6 +80,13 @@ class ShieldSettings(BaseModel):
     horizon_s: float = Field(1.0, gt=0, description="Minimum time to collision kept, s.")
     slow_margin: float = Field(0.05, ge=0, description="Footprint margin for slowing down, m.")
     stop_margin: float = Field(0.02, ge=0, description="Footprint margin for stopping, m.")
+    recovery_stop_margin: float = Field(
+        0.005,
+        ge=0,
+        description="Footprint margin for stopping while a recovery motion runs (slow, "
+        "bounded, planned on the newest scan), m: at stop_margin a robot whose turn sweeps "
+        "a little nearer a wall cannot turn out of a tight spot.",
+    )
     creep_ratio: float = Field(
         0.25,
         ge=0,
@@ -224,6 +231,7 @@ class RobotAgent:
                 s.shield.slow_margin,
                 s.shield.stop_margin,
                 s.shield.creep_ratio,
+                s.shield.recovery_stop_margin,
             )
             if s.shield.enabled
             else None
@@ -247,7 +255,9 @@ class RobotAgent:
         self._goal: GoalPose | None = None
         self._operator_goal: GoalPose | None = None  # a goal an operator sent (sacplanner goal)
         self._driver_goal_then: GoalPose | None = None  # the driver's goal when it came
-        self.recovery = RecoveryMotion(s.recovery, s.robot.limits, s.robot.footprint)
+        self.recovery = RecoveryMotion(
+            s.recovery, s.robot.limits, s.robot.footprint, s.shield.recovery_stop_margin
+        )
         self._shield_verdict: ShieldVerdict = "clear"  # the worst since the last scan sent
         self._last_verdict: ShieldVerdict = "clear"  # of the last control tick
         self._result: GoalResult | None = None  # the edge's latest verdict on the goal
@@ -529,7 +539,8 @@ class RobotAgent:
             shield_state = verdict = "clear"
             if self.shield is not None:
                 asked = (v, w)
-                v, w, shield_state = self.shield.filter(v, w, (odom.x, odom.y, odom.yaw))
+                pose, recovering = (odom.x, odom.y, odom.yaw), self.recovery.running is not None
+                v, w, shield_state = self.shield.filter(v, w, pose, recovering)
                 verdict = planner_verdict(asked, (v, w), shield_state, self.shield.limits)
             self._last_verdict = verdict
             verdicts = (self._shield_verdict, verdict)

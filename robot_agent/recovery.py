@@ -26,7 +26,7 @@ Each motion is bounded: by its distance or angle here, and by the edge's time fo
 The motions ask only for commands the shield will let through: each tick's candidates are
 checked against the newest scan by a shield of the robot's own geometry
 (``robot_agent.shield.SafetyShield``, the agent's real shield still filtering what comes
-out). A robot wedged at a tight turn, its corners a few cm from the walls, cannot turn on
+out), both at the shield's margin for recovery motions (5 mm, not the planner's 2 cm). A robot wedged at a tight turn, its corners a few cm from the walls, cannot turn on
 the spot either way and cannot back straight off; it can turn while creeping forward or
 back a few cm/s (a several-point turn), and back off along an arc, so ``turn_to_free``
 turns with the creep speed that lets it turn fastest (on the spot first) and ``back_off``
@@ -109,11 +109,20 @@ class RecoveryMotion:
         params: RecoveryMotionParams | None = None,
         limits: DriveLimits | None = None,
         footprint: Footprint | None = None,
+        stop_margin: float = 0.005,
     ):
         self.params = params or RecoveryMotionParams()
         self.limits = limits or DriveLimits()
-        # The shield's check with the robot's geometry, to ask only for what it lets through.
-        self._check = SafetyShield(footprint, self.limits)
+        # The shield's check with the robot's geometry and its margin for recovery motions
+        # (`stop_margin`: ShieldSettings.recovery_stop_margin), to ask only for what it lets
+        # through.
+        self._check = SafetyShield(
+            footprint,
+            self.limits,
+            stop_margin=max(stop_margin, 0.02),
+            slow_margin=max(stop_margin, 0.05),
+            recovery_stop_margin=stop_margin,
+        )
         self.trail = PoseTrail(self.params.trail_m, self.params.trail_spacing_m)
         self.running: str | None = None
         self._target: tuple[float, float] | float | None = None  # back-off point or heading
@@ -278,7 +287,7 @@ class RecoveryMotion:
         """What the shield would make of (v, w) here; None where it would hold the robot."""
         if self._points is None:
             return None
-        v_out, w_out, state = self._check.filter(v, w, pose)
+        v_out, w_out, state = self._check.filter(v, w, pose, recovering=True)
         held = abs(v_out) < HELD_FRACTION * self.limits.v_max and (
             abs(w_out) < HELD_FRACTION * self.limits.w_max
         )

@@ -34,6 +34,11 @@ Defaults (Jackal-sized robot, 0.5 m/s, 1.5 m/s^2 braking):
   slow-down: through a 0.85 m doorway a centred robot keeps 0.26 m each side.
 - ``stop_margin = 0.02 m``: about a 2D LiDAR's range accuracy.
 - ``creep_ratio = 0.25``: 0.125 m/s at full speed, a 0.01 m braking distance.
+- ``recovery_stop_margin = 0.005 m`` while a recovery motion runs (robot_agent.recovery):
+  those are slow (0.15 m/s, 0.8 rad/s at most), bounded, and planned on the robot's own
+  newest scan, as Nav2's spin and back-up check the bare footprint against the costmap. A
+  robot whose turn sweeps within 2 cm of a wall (a corner 6 mm off it at a tight turn, in
+  the training env's wedged starts) can then turn out; at 2 cm it stands for good.
 """
 
 from __future__ import annotations
@@ -102,11 +107,14 @@ class SafetyShield:
         slow_margin: float = 0.05,
         stop_margin: float = 0.02,
         creep_ratio: float = 0.25,
+        recovery_stop_margin: float = 0.005,
     ) -> None:
-        if horizon_s <= 0 or not 0 <= stop_margin <= slow_margin or not 0 <= creep_ratio <= 1:
+        margins_ok = 0 <= recovery_stop_margin <= stop_margin <= slow_margin
+        if horizon_s <= 0 or not margins_ok or not 0 <= creep_ratio <= 1:
             raise ValueError(
-                "need horizon_s > 0, 0 <= stop_margin <= slow_margin and 0 <= creep_ratio <= 1, "
-                f"got {horizon_s}, {stop_margin}, {slow_margin}, {creep_ratio}"
+                "need horizon_s > 0, 0 <= recovery_stop_margin <= stop_margin <= slow_margin "
+                f"and 0 <= creep_ratio <= 1, got {horizon_s}, {recovery_stop_margin}, "
+                f"{stop_margin}, {slow_margin}, {creep_ratio}"
             )
         self.footprint = footprint or Footprint()
         self.limits = limits or DriveLimits()
@@ -114,6 +122,7 @@ class SafetyShield:
         self.slow_margin = slow_margin
         self.stop_margin = stop_margin
         self.creep_ratio = creep_ratio
+        self.recovery_stop_margin = recovery_stop_margin
         # Turn rates a refused command may be creeping on instead of its own.
         w_max = self.limits.w_max
         self._turn_rates = np.linspace(-w_max, w_max, 2 * math.ceil(w_max / STEER_STEP) + 1)
@@ -131,7 +140,7 @@ class SafetyShield:
         self._scan_pose = pose
 
     def filter(
-        self, v: float, w: float, pose: Pose | None = None
+        self, v: float, w: float, pose: Pose | None = None, recovering: bool = False
     ) -> tuple[float, float, ShieldState]:
         """The command to apply instead of (v, w), and the shield's state.
 
@@ -143,23 +152,27 @@ class SafetyShield:
         between 5 Hz scans). Without any scan yet the shield is blind: it stops.
         A reverse command is checked along its own (backward) arc, so reversing
         away from an obstacle in front passes untouched when the rear is clear.
+        `recovering`: the command is a recovery motion's, held to `recovery_stop_margin`.
         """
         if v == 0.0 and w == 0.0:
             return 0.0, 0.0, "clear"
         if self._points is None:
             return 0.0, 0.0, "shield_stop"
-        return self._decide(self._current_points(pose), v, w)
+        stop_margin = self.recovery_stop_margin if recovering else self.stop_margin
+        return self._decide(self._current_points(pose), v, w, stop_margin)
 
     def _decide(
-        self, points: np.ndarray, v: float, w: float, fallback: bool = True
+        self, points: np.ndarray, v: float, w: float, stop_margin: float, fallback: bool = True
     ) -> tuple[float, float, ShieldState]:
         times, depth, depth0 = self._arc_depths(points, v, w)
         t_slow = _first_contact(times, depth, depth0, self.slow_margin)
         if t_slow is None:
             return v, w, "clear"
-        t_stop = _first_contact(times, depth, depth0, self.stop_margin)
+        t_stop = _first_contact(times, depth, depth0, stop_margin)
         if t_stop is not None and t_stop <= self._braking_time(v, w):
-            return self._nearest_safe(points, v, w) if fallback else (0.0, 0.0, "shield_stop")
+            if not fallback:
+                return 0.0, 0.0, "shield_stop"
+            return self._nearest_safe(points, v, w, stop_margin)
         # Scaling v and w together keeps the predicted path, so a contact stays where it
         # was predicted and the time to reach it becomes the horizon (or more).
         scale = max(t_slow / self.horizon_s, self.creep_ratio)
@@ -167,7 +180,7 @@ class SafetyShield:
             scale = min(scale, t_stop / self.horizon_s)
         return v * scale, w * scale, "shield_slow"
 
-    def _nearest_safe(self, points: np.ndarray, v: float, w: float):
+    def _nearest_safe(self, points: np.ndarray, v: float, w: float, stop_margin: float):
         """For a refused (v, w): its own path at creep speed, else creeping at the safe turn
         rate nearest its (of two as near, the one slowed least), else a stop."""
         if v == 0.0:  # a turn on the spot that would sweep into something
@@ -181,7 +194,7 @@ class SafetyShield:
         for distance, w_try in [(0.0, own_w), *nearest_first]:
             if best is not None and distance > best[0] + 1e-9:
                 break
-            v_out, w_out, state = self._decide(points, creep_v, w_try, fallback=False)
+            v_out, w_out, state = self._decide(points, creep_v, w_try, stop_margin, False)
             if state != "shield_stop" and (best is None or abs(v_out) > abs(best[1])):
                 best = (distance, v_out, w_out)
         if best is None:

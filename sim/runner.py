@@ -59,11 +59,11 @@ ROBOT_ID = "r1"
 class CommandFilter(Protocol):
     """The robot's on-board last check of a command against the newest scan (the agent's
     `robot_agent.shield.SafetyShield` is one): returns the command to drive and a state,
-    "clear" when it left the command alone."""
+    "clear" when it left the command alone; `recovering`: a recovery motion's command."""
 
     def set_scan(self, scan: LaserScan) -> None: ...
 
-    def filter(self, v: float, w: float) -> tuple[float, float, str]: ...
+    def filter(self, v: float, w: float, recovering: bool = False) -> tuple[float, float, str]: ...
 
 
 @dataclass
@@ -234,7 +234,8 @@ class ClosedLoop:
                 # The scan is this tick's, taken where the robot stands: no motion to undo.
                 self.shield.set_scan(scan)
                 asked = (v_cmd, w_cmd)
-                v_cmd, w_cmd, state = self.shield.filter(v_cmd, w_cmd)
+                recovering = self.motion.running is not None
+                v_cmd, w_cmd, state = self.shield.filter(v_cmd, w_cmd, recovering=recovering)
                 res.shield_ticks += state != "clear"
                 self._verdict = planner_verdict(asked, (v_cmd, w_cmd), state, self.limits)
             front = self.world.nearest_front_obstacle(

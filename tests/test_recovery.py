@@ -112,15 +112,16 @@ def test_turn_to_free_turns_the_other_way_round_once_the_shield_refuses_the_shor
 
 
 def test_wedged_in_a_corridor_turn_to_free_creeps_through_the_turn_the_shield_refuses_on_the_spot():
-    # A 0.6-m corridor along x, the robot 49 degrees across it and 2 cm off its middle: its
-    # corners are so near both walls that the shield holds a turn on the spot either way.
+    # A 0.6-m corridor along x, the robot 51 degrees across it and 3 cm off its middle: its
+    # corners are so near both walls (5 mm) that the shield holds a turn on the spot either
+    # way, even with the margin it keeps for recovery motions.
     xs = np.arange(-2.0, 2.0, 0.01)
     walls = np.concatenate([np.stack([xs, np.full_like(xs, sy)], axis=1) for sy in (0.3, -0.3)])
     shield, motion = SafetyShield(), RecoveryMotion()
-    pose = (0.0, 0.02, 0.85)
+    pose = (0.0, 0.03, 0.89)
     shield.set_points(to_robot_frame(walls, *pose))
     for w in (0.8, -0.8):
-        v_out, w_out, state = shield.filter(0.0, w)
+        v_out, w_out, state = shield.filter(0.0, w, recovering=True)
         assert state == "shield_stop" or abs(w_out) < HELD_FRACTION * DriveLimits().w_max
     motion.set_points(to_robot_frame(walls, *pose), pose)
     target = pose[2] + motion.freest_direction(pose)
@@ -131,28 +132,28 @@ def test_wedged_in_a_corridor_turn_to_free_creeps_through_the_turn_the_shield_re
         points = to_robot_frame(walls, *pose)
         motion.set_points(points, pose)
         shield.set_points(points)
-        v, w, state = shield.filter(*motion.command("turn_to_free", pose))
+        v, w, state = shield.filter(*motion.command("turn_to_free", pose), recovering=True)
         refused += state == "shield_stop"
         x, y, yaw = pose
         pose = (x + v * math.cos(yaw) * DT, y + v * math.sin(yaw) * DT, yaw + w * DT)
     assert refused == 0
     # It turned to its freest direction, staying where it was in the corridor.
     assert abs(math.remainder(pose[2] - target, 2 * math.pi)) < 0.15
-    assert math.dist(pose[:2], (0.0, 0.02)) < 0.05
+    assert math.dist(pose[:2], (0.0, 0.03)) < 0.05
 
 
 def test_wedged_across_a_corridor_turn_to_path_turns_towards_the_plan_and_drives_on_along_it():
-    # The same wedge; the plan runs along the corridor (+x), 49 degrees to the robot's right,
+    # The same wedge; the plan runs along the corridor (+x), 51 degrees to the robot's right,
     # the way the edge's command says (plan_bearing). Turning on the spot is refused either
     # way; the motion turns towards the plan, creeping or shunting a few cm, then follows it.
     xs = np.arange(-2.0, 2.0, 0.01)
     walls = np.concatenate([np.stack([xs, np.full_like(xs, sy)], axis=1) for sy in (0.3, -0.3)])
     path = np.stack([np.linspace(-1.0, 2.0, 61), np.zeros(61)], axis=1)
     shield, motion = SafetyShield(), RecoveryMotion()
-    start = (0.0, 0.02, 0.85)
+    start = (0.0, 0.03, 0.89)
     shield.set_points(to_robot_frame(walls, *start))
     for w in (0.8, -0.8):
-        v_out, w_out, state = shield.filter(0.0, w)
+        v_out, w_out, state = shield.filter(0.0, w, recovering=True)
         assert state == "shield_stop" or abs(w_out) < HELD_FRACTION * DriveLimits().w_max
     pose, refused, faced_at = start, 0, None
     for k in range(round(6.0 / DT)):  # the agent's loop: the motion, then the real shield
@@ -160,7 +161,8 @@ def test_wedged_across_a_corridor_turn_to_path_turns_towards_the_plan_and_drives
         motion.set_points(points, pose)
         shield.set_points(points)
         bearing = plan_bearing(path, *pose)
-        v, w, state = shield.filter(*motion.command("turn_to_path", pose, False, bearing))
+        command = motion.command("turn_to_path", pose, False, bearing)
+        v, w, state = shield.filter(*command, recovering=True)
         refused += state == "shield_stop"
         x, y, yaw = pose
         pose = (x + v * math.cos(yaw) * DT, y + v * math.sin(yaw) * DT, yaw + w * DT)

@@ -174,3 +174,38 @@ def test_without_a_scan_the_shield_stops_any_motion():
 def test_margins_must_be_ordered():
     with pytest.raises(ValueError, match="stop_margin <= slow_margin"):
         SafetyShield(FOOTPRINT, LIMITS, slow_margin=0.01, stop_margin=0.05)
+
+
+def corridor_wedge(shield: SafetyShield) -> SafetyShield:
+    """The robot 49 degrees across a 0.6-m corridor, 2 cm off its middle: two corners 1.3 cm
+    from the walls, and a turn on the spot either way sweeps them nearer."""
+    xs = np.arange(-2.0, 2.0, 0.01)
+    walls = np.concatenate([np.stack([xs, np.full_like(xs, y)], axis=1) for y in (0.3, -0.3)])
+    x, y, yaw = 0.0, 0.02, 0.85
+    c, s = math.cos(yaw), math.sin(yaw)
+    dx, dy = walls[:, 0] - x, walls[:, 1] - y
+    shield.set_points(np.stack([c * dx + s * dy, -s * dx + c * dy], axis=1))
+    return shield
+
+
+def test_a_recovery_motion_may_turn_where_the_planners_margin_holds_the_robot():
+    shield = corridor_wedge(SafetyShield(FOOTPRINT, LIMITS))
+    for w in (0.8, -0.8):
+        assert shield.filter(0.0, w) == (0.0, 0.0, "shield_stop")  # 2 cm: not either way
+        _, w_out, state = shield.filter(0.0, w, recovering=True)  # 5 mm: it may turn out
+        assert state == "shield_slow" and w_out * w > 0 and abs(w_out) >= 0.05 * LIMITS.w_max
+
+
+def test_a_recovery_motion_keeps_the_recovery_margin():
+    strict = corridor_wedge(SafetyShield(FOOTPRINT, LIMITS, recovery_stop_margin=0.02))
+    assert strict.filter(0.0, 0.8, recovering=True) == (0.0, 0.0, "shield_stop")
+    wall_4_mm_ahead = np.stack([np.full(41, FOOTPRINT.length / 2 + 0.004), np.linspace(-1, 1, 41)])
+    shield = SafetyShield(FOOTPRINT, LIMITS)
+    shield.set_points(wall_4_mm_ahead.T)
+    assert shield.filter(0.1, 0.0, recovering=True) == (0.0, 0.0, "shield_stop")
+    assert shield.filter(-0.1, 0.0, recovering=True)[2] == "clear"  # away from it
+
+
+def test_the_recovery_margin_is_at_most_the_stop_margin():
+    with pytest.raises(ValueError, match="recovery_stop_margin <= stop_margin"):
+        SafetyShield(FOOTPRINT, LIMITS, stop_margin=0.02, recovery_stop_margin=0.03)

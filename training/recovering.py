@@ -56,7 +56,7 @@ class _Robot:
             if waypoint.recovery == "sp_handoff":
                 v, w = (float(a) for a in planned_by_sp(env))
         self.shield.set_scan(scan)  # taken where the robot stands: no motion to undo
-        v_out, w_out, state = self.shield.filter(v, w)
+        v_out, w_out, state = self.shield.filter(v, w, recovering=self.motion.running is not None)
         self.verdict = planner_verdict((v, w), (v_out, w_out), state, self.shield.limits)
         self.refused += self.verdict == "shield_stop"
         return v_out, w_out
