@@ -8,9 +8,10 @@ import json
 import numpy as np
 
 from sacplanner.cli import main
+from services.inference.registry import make_planner
 from services.progress import ProgressParams
-from training.env import EnvParams
-from training.evaluate import run_episodes, shielded_actor
+from training.env import EnvParams, PolarNavEnv
+from training.evaluate import planner_actor, run_episodes, shielded_actor
 from training.recovering import recovering_actor
 
 
@@ -64,3 +65,23 @@ def test_eval_with_recoveries_needs_the_shield_and_reports_both(tmp_path, capsys
     assert report["shield"] is True and report["recoveries"] is True
     assert report["policy"] == "sp + shield + recoveries"
     assert report["overall"]["episodes"] == 2
+
+
+def run_episode(act, params: EnvParams, index: int) -> str:
+    """The outcome of eval-split episode `index` driven by `act`."""
+    env = PolarNavEnv(params)
+    obs, _ = env.reset(seed=0, options={"index": index})
+    while True:
+        obs, _, terminated, truncated, info = env.step(act([env], obs[None])[0])
+        if terminated or truncated:
+            return info["outcome"]
+
+
+def test_a_wedged_start_is_left_by_a_recovery_turn_the_planners_margin_would_refuse():
+    # Episode 1387: the robot starts across a tight turn, corners 1.7 cm from the walls; the
+    # way out sweeps them within 6 mm. Held to the planner's 2 cm, no recovery moves it; at
+    # the shield's 5 mm for recovery motions, the turn towards the plan frees it.
+    params = EnvParams(split="eval")
+    sp = planner_actor(make_planner("sp"))
+    assert run_episode(recovering_actor(sp, recovery_stop_margin=0.02), params, 1387) == "timeout"
+    assert run_episode(recovering_actor(sp), params, 1387) == "goal"

@@ -28,12 +28,14 @@ NO_WAYPOINTS = np.zeros((0, 2), np.float32)
 class _Robot:
     """One env's deployed robot for the length of an episode."""
 
-    def __init__(self, env: PolarNavEnv, params: GoalParams | None):
+    def __init__(self, env: PolarNavEnv, params: GoalParams | None, recovery_stop_margin: float):
         self.episode = env.episode
-        limits = env.params.limits
-        self.shield = SafetyShield(env.episode.world.footprint, limits)
+        limits, footprint = env.params.limits, env.episode.world.footprint
+        self.shield = SafetyShield(footprint, limits, recovery_stop_margin=recovery_stop_margin)
         self.goals = GoalSupervisor(params)
-        self.motion = RecoveryMotion(limits=limits, footprint=env.episode.world.footprint)
+        self.motion = RecoveryMotion(
+            limits=limits, footprint=footprint, stop_margin=recovery_stop_margin
+        )
         self.verdict = "clear"  # the shield's on the last command, as the odometry reports it
         self.refused = 0  # commands the shield refused, recoveries' own included
 
@@ -89,8 +91,11 @@ class _Robot:
         )
 
 
-def recovering_actor(actor: Callable, params: GoalParams | None = None) -> Callable:
-    """``actor`` as a deployed robot drives it, with the recovery behaviours."""
+def recovering_actor(
+    actor: Callable, params: GoalParams | None = None, recovery_stop_margin: float = 0.005
+) -> Callable:
+    """``actor`` as a deployed robot drives it, with the recovery behaviours (held by the
+    shield to ``recovery_stop_margin``, ShieldSettings' default)."""
     from services.inference.registry import make_planner
     from training.demos import expert_action
 
@@ -102,7 +107,7 @@ def recovering_actor(actor: Callable, params: GoalParams | None = None) -> Calla
         for i, env in enumerate(envs):
             robot = robots.get(id(env))
             if robot is None or robot.episode is not env.episode:
-                robot = robots[id(env)] = _Robot(env, params)
+                robot = robots[id(env)] = _Robot(env, params, recovery_stop_margin)
             actions[i] = robot.command(env, *actions[i], lambda e: expert_action(e, sp))
         return actions
 
