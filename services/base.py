@@ -305,6 +305,9 @@ class ZenohService(ABC):
     def forget_robot(self, robot_id: str) -> None:
         """Drop the stage's and the service's state of a robot that left."""
 
+    def robot_arrived(self, robot_id: str) -> None:  # noqa: B027 (a hook, empty by default)
+        """A robot's token appeared (no lock held); nothing to do unless a service says so."""
+
     # --- life cycle ------------------------------------------------------------------------
 
     def start(self) -> Self:
@@ -453,6 +456,7 @@ class ZenohService(ABC):
         if sample.kind == zenoh.SampleKind.PUT:
             with self._lock:
                 self._alive.add(robot_id)
+            self.robot_arrived(robot_id)
             return
         with self._lock:
             self._alive.discard(robot_id)

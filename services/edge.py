@@ -54,6 +54,14 @@ class EdgeSettings(CostmapServiceSettings, WaypointServiceSettings, InferenceSer
         "them all, ms: under load the policy's fixed cost per pass is shared; with nothing "
         "pending a tick is planned at once (0: plan what was ready at the start).",
     )
+    balance_robots: bool = Field(
+        True,
+        description="Pipeline workers take equal shares of the robots (rendezvous with "
+        "bounded loads: none more than ceil(robots / workers)), so one is not full while "
+        "another has room; a robot arriving or leaving may move another robot. False: "
+        "plain rendezvous, where only a worker joining or leaving moves robots "
+        "(services.sharding).",
+    )
     background_planning: bool = Field(
         True,
         description="A pipeline worker makes global plans in a planner process of its own, "

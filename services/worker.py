@@ -88,7 +88,9 @@ class PipelineWorker(ZenohService):
         self.pair_deadline_s = settings.pair_deadline_ms / 1000.0
         self.latency_compensation = settings.latency_compensation
         self.gather_budget_s = settings.gather_budget_ms / 1000.0
-        self.membership = Membership(self.instance, replicas, self._on_workers_changed)
+        self.membership = Membership(
+            self.instance, replicas, self._on_workers_changed, settings.balance_robots
+        )
         self.admission = Admission(settings.admission)
         self._pairs: SeqPairs[Odometry, LaserScan] = SeqPairs(self.counters)
         self._ticks = self.new_slot()  # robot_id -> (Odometry, LaserScan) of one seq
@@ -120,10 +122,15 @@ class PipelineWorker(ZenohService):
         self._drop_pipeline(robot_id)
         self._refused_at.pop(robot_id, None)
         self.admission.release(robot_id)
-        self.membership.forget(robot_id)
+        if self.membership.forget(robot_id):  # the shares rebalance: one may move away
+            self._move_away(self._unowned())
         self.inference_stage.forget(robot_id)
         self._goals.pop(robot_id, None)
         self.goals.forget(robot_id)
+
+    def robot_arrived(self, robot_id: str) -> None:
+        if self.membership.robot_arrived(robot_id):  # the shares rebalance
+            self._on_workers_changed()
 
     def health(self) -> dict:
         health = super().health()
@@ -206,18 +213,26 @@ class PipelineWorker(ZenohService):
 
     # --- ownership -------------------------------------------------------------------------
 
-    def _on_workers_changed(self, _workers: frozenset[str]) -> None:
+    def _on_workers_changed(self, _workers: frozenset[str] | None = None) -> None:
+        """Let go of the robots this worker no longer owns (no lock held)."""
         with self._lock:
-            held = self._served | set(self.admission.admitted)
-            leaving = [rid for rid in held if not self.membership.owns(rid)]
+            leaving = self._unowned()
+        if leaving:
+            with self.stage_lock, self._lock:
+                self._move_away(leaving)
+
+    def _unowned(self) -> list[str]:
+        held = self._served | set(self.admission.admitted)
+        return [robot_id for robot_id in held if not self.membership.owns(robot_id)]
+
+    def _move_away(self, leaving: list[str]) -> None:
+        """Drop the pipelines of robots another worker owns now (stage and service locks
+        held): their costmaps start anew there."""
         for robot_id in leaving:
             self._ticks.discard(robot_id)
             self.admission.release(robot_id)
-        if leaving:
-            with self.stage_lock, self._lock:
-                for robot_id in leaving:
-                    self._drop_pipeline(robot_id)
-                    self.counters.count("moved_away")
+            self._drop_pipeline(robot_id)
+            self.counters.count("moved_away")
 
     def _drop_pipeline(self, robot_id: str) -> None:
         """Forget what the stages built of a robot (not its goal or planner choice)."""

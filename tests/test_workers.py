@@ -4,12 +4,14 @@ leaving, every robot served again by the other, with no stale command ever appli
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
 
@@ -31,7 +33,7 @@ from services.admission import Admission, AdmissionParams
 from services.base import host_chunk
 from services.costmap.stage import CostmapStage
 from services.edge import SERVICE_NAMES, EdgeSettings, make_stages
-from services.sharding import WORKER_SERVICE, Membership, owners
+from services.sharding import WORKER_SERVICE, Membership, balanced_owners, owners
 from services.worker import PipelineWorker
 from sim.driver import SimWorld
 
@@ -74,6 +76,58 @@ def test_replicas_are_the_highest_distinct_workers_and_the_first_is_the_owner():
         assert len(set(two)) == 2 and two[0] == owners(robot, ["a", "b", "c"])[0]
     with pytest.raises(ValueError, match="replicas"):
         Membership("a", replicas=0)
+
+
+def test_balanced_every_robot_has_its_owners_and_no_worker_more_than_its_share():
+    robots = FLEET[:70]
+    for workers in (["a", "b"], ["a", "b", "c"], ["a", "b", "c", "d"]):
+        for count in (1, 2):
+            assigned = balanced_owners(robots, workers, count)
+            assert all(len(set(o)) == len(o) == count for o in assigned.values())
+            load = Counter(w for o in assigned.values() for w in o)
+            fair = len(robots) * count / len(workers)
+            # One robot each: the fair share rounded up; a second each: within 10% of it.
+            assert max(load.values()) <= (math.ceil(fair) if count == 1 else 1.1 * fair), load
+    # Where plain rendezvous splits these 70 robots 29 / 41, balanced splits them 35 / 35.
+    plain = Counter(owners(r, ["a", "b"])[0] for r in robots)
+    assert sorted(plain.values()) == [29, 41]
+    assert sorted(Counter(balanced_owners(robots, ["a", "b"])[r][0] for r in robots).values()) == [
+        35,
+        35,
+    ]
+
+
+def test_balanced_a_worker_leaving_moves_its_robots_and_hardly_any_other():
+    for workers in (["a", "b", "c"], ["a", "b", "c", "d"]):
+        before = balanced_owners(FLEET, workers)
+        after = balanced_owners(FLEET, [w for w in workers if w != "c"])
+        moved = {r for r in FLEET if before[r] != after[r]}
+        orphans = {r for r in FLEET if before[r] == ["c"]}
+        assert orphans <= moved and len(moved - orphans) <= 0.01 * len(FLEET)
+
+
+def test_balanced_a_robot_arriving_or_leaving_moves_at_most_one_other_of_two_workers():
+    previous = balanced_owners([], ["a", "b"])
+    for k in range(1, 120):
+        now = balanced_owners(FLEET[:k], ["a", "b"])
+        # The assignment is a function of the robots: leaving undoes what arriving did.
+        assert sum(previous[r] != now[r] for r in previous) <= 1
+        previous = now
+
+
+def test_a_balanced_membership_follows_the_robots_and_says_when_others_may_move():
+    members = [Membership(me) for me in ("a", "b")]
+    for m in members:
+        m.join("a")
+        m.join("b")
+        assert all(m.robot_arrived(r) for r in FLEET[:70])
+        assert not m.robot_arrived(FLEET[0])  # already known
+    mine = [[r for r in FLEET[:70] if m.owns(r)] for m in members]
+    assert sorted(map(len, mine)) == [35, 35] and not set(mine[0]) & set(mine[1])
+    assert members[0].forget(FLEET[0]) and not members[0].forget(FLEET[0])
+    plain = Membership("a", balanced=False)
+    assert not plain.robot_arrived(FLEET[0]) and not plain.forget(FLEET[0])
+    assert plain.owns(FLEET[0])  # alone: all its own
 
 
 def _member(workers):
