@@ -26,7 +26,8 @@ Each motion is bounded: by its distance or angle here, and by the edge's time fo
 The motions ask only for commands the shield will let through: each tick's candidates are
 checked against the newest scan by a shield of the robot's own geometry
 (``robot_agent.shield.SafetyShield``, the agent's real shield still filtering what comes
-out), both at the shield's margin for recovery motions (5 mm, not the planner's 2 cm). A robot wedged at a tight turn, its corners a few cm from the walls, cannot turn on
+out), both at the shield's margin for recovery motions (5 mm, not the planner's 2 cm).
+A robot wedged at a tight turn, its corners a few mm from the walls, cannot turn on
 the spot either way and cannot back straight off; it can turn while creeping forward or
 back a few cm/s (a several-point turn), and back off along an arc, so ``turn_to_free``
 turns with the creep speed that lets it turn fastest (on the spot first) and ``back_off``
