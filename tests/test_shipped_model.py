@@ -40,8 +40,8 @@ def test_shipped_policy_loads_and_acts_on_a_batch():
 
 
 def test_the_served_graph_acts_as_the_network_it_was_made_of():
-    # On the CPU, act() runs a TorchScript graph optimised for inference (fused, packed
-    # weights); it must give the eager modules' actions, for every batch size a fleet makes.
+    # On the CPU, act() runs the network exported to an ONNX Runtime session; it must give
+    # the eager modules' actions, for every batch size a fleet makes.
     policy = SACPolicy.load(DEFAULT_POLICY, "cpu")
     rng = np.random.default_rng(1)
     for batch in (1, 2, 7, 32):
@@ -49,7 +49,7 @@ def test_the_served_graph_acts_as_the_network_it_was_made_of():
         with torch.no_grad():
             eager = policy.network(torch.as_tensor(states)).numpy()
         np.testing.assert_allclose(policy.act(states), eager, rtol=0, atol=1e-5)
-    assert policy._served is not None  # the graph, not the modules, answered
+    assert policy._served is not None  # the session, not the modules, answered
 
 
 @pytest.mark.timeout(400)

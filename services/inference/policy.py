@@ -6,10 +6,12 @@ checkpoint into them and acts with the mean of the squashed Gaussian.
 
 from __future__ import annotations
 
+import io
 import math
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -202,7 +204,7 @@ class SACPolicy:
         self.network = network.to(self.device).eval()
         self.meta = meta
         self.training = training or {}
-        self._served: torch.jit.ScriptModule | None = None  # built at the first act (CPU)
+        self._served: Any = None  # the onnxruntime session, built at the first act (CPU)
 
     @property
     def obs_shape(self) -> tuple[int, int, int]:
@@ -224,10 +226,13 @@ class SACPolicy:
     def act(self, states: np.ndarray) -> np.ndarray:
         """(B, C, H, W) uint8 -> (B, 2) float32 (v, w); a single state gives (2,)."""
         single = states.ndim == 3
-        x = torch.as_tensor(states[None] if single else states, device=self.device)
-        if tuple(x.shape[1:]) != self.obs_shape:
-            raise ValueError(f"state shape {tuple(x.shape[1:])} != policy's {self.obs_shape}")
-        a = self._forward(x).float().cpu().numpy()
+        batch = np.asarray(states[None] if single else states)
+        if tuple(batch.shape[1:]) != self.obs_shape:
+            raise ValueError(f"state shape {tuple(batch.shape[1:])} != policy's {self.obs_shape}")
+        if self._on_session() and batch.dtype == np.uint8:
+            a = self._session().run(None, {OBS_INPUT: np.ascontiguousarray(batch)})[0]
+        else:
+            a = self.network(torch.as_tensor(batch, device=self.device)).float().cpu().numpy()
         return a[0] if single else a
 
     def warm_up(self, max_batch: int) -> None:
@@ -237,28 +242,51 @@ class SACPolicy:
         for size in range(1, max_batch + 1):
             self.act(np.zeros((size, *self.obs_shape), np.uint8))
 
-    def _forward(self, x: torch.Tensor) -> torch.Tensor:
-        """The network on the CPU as a frozen TorchScript graph optimised for inference
-        (convolutions fused with their ReLU, weights packed once for oneDNN): half the time
-        of the eager modules for a fleet's batch, the same actions to within float rounding
-        (1e-7; tests/test_shipped_model.py). Elsewhere, or with autocast convolutions, the modules.
-        Built at the first call; each new batch size pays a few ms once (its kernels)."""
-        if self.device.type != "cpu" or self.network.encoder.conv_dtype is not None:
-            return self.network(x)
+    def _on_session(self) -> bool:
+        """On the CPU the network runs as an ONNX Runtime session: a policy this small
+        spends most of a PyTorch forward pass in per-operator overhead, and the session
+        acts in a quarter of the time at batch 1 and half at 8-32 (0.13 against 0.56 ms and
+        2.4 against 5.2 ms on the 2-core EPYC host; docs/results.md), the same actions to
+        within float rounding (5e-7; tests/test_shipped_model.py). Elsewhere, or with
+        autocast convolutions, the modules."""
+        return self.device.type == "cpu" and self.network.encoder.conv_dtype is None
+
+    def _session(self) -> Any:
         if self._served is None:
-            self._served = _inference_graph(self.network, self.obs_shape)
-        return self._served(x)
+            self._served = _inference_session(self.network, self.obs_shape)
+        return self._served
 
 
-def _inference_graph(network: PolicyNetwork, obs_shape: tuple[int, ...]) -> torch.jit.ScriptModule:
-    """``network`` traced and optimised for CPU inference. TorchScript is deprecated upstream
-    in favour of torch.compile / torch.export, which compile C++ at run time (seconds per
-    process and per shape); with torch pinned (pyproject) the traced graph stays what it
-    is, so its notices are kept out of the edge's log."""
+OBS_INPUT = "obs"  # the served session's input: (B, C, H, W) uint8 states
+
+
+def _inference_session(network: PolicyNetwork, obs_shape: tuple[int, ...]) -> Any:
+    """``network`` exported to ONNX (in memory, any batch size) and loaded for CPU inference
+    on one thread: an edge runs one worker per core, and these layers are too small for
+    more threads to pay. The exporter's notices (its TorchScript path is deprecated
+    upstream; with torch pinned it stays what it is) are kept out of the edge's log."""
+    import onnxruntime
+
     example = torch.zeros((1, *obs_shape), dtype=torch.uint8)
+    graph = io.BytesIO()
     with warnings.catch_warnings(), torch.no_grad():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        return torch.jit.optimize_for_inference(torch.jit.trace(network, example))
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            network,
+            example,
+            graph,
+            input_names=[OBS_INPUT],
+            output_names=["action"],
+            dynamic_axes={OBS_INPUT: {0: "batch"}, "action": {0: "batch"}},
+            opset_version=17,
+            dynamo=False,
+        )
+    options = onnxruntime.SessionOptions()
+    options.intra_op_num_threads = options.inter_op_num_threads = 1
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return onnxruntime.InferenceSession(
+        graph.getvalue(), options, providers=["CPUExecutionProvider"]
+    )
 
 
 def policy_blob(network: PolicyNetwork, meta: PolicyMeta, training: dict) -> dict:
