@@ -1,8 +1,13 @@
-"""Inference latency of the shipped policy at batch 1 and batch 64, and states/s."""
+"""Inference latency of the shipped policy at batch 1, 8 and 64, and states/s: as served
+(SACPolicy.act, the ONNX Runtime session) and, in the same process, the PyTorch modules
+it was exported from."""
 
 from __future__ import annotations
 
-DESCRIPTION = "SACPolicy.act latency at batch 1 and 64, states/s (the shipped model)"
+DESCRIPTION = (
+    "SACPolicy.act latency at batch 1, 8 and 64, states/s, against the PyTorch modules "
+    "(the shipped model)"
+)
 
 
 def add_arguments(parser) -> None:
@@ -31,6 +36,13 @@ def run(args) -> dict:
         t = time_calls(lambda i, s=states: policy.act(s), args.calls)
         figures |= summary(f"batch{b}", t)
         figures[f"batch{b}_states_per_s"] = round(b / float(np.median(t)), 1)
+        x = torch.as_tensor(states)
+        with torch.no_grad():
+            t_modules = time_calls(lambda i, x=x: policy.network(x), args.calls)
+        figures[f"modules_batch{b}_ms_median"] = round(1000 * float(np.median(t_modules)), 3)
+        figures[f"batch{b}_modules_vs_served"] = round(
+            float(np.median(t_modules)) / float(np.median(t)), 2
+        )
     figures["batch64_vs_64x_batch1"] = round(
         64 * figures["batch1_ms_median"] / figures["batch64_ms_median"], 2
     )
