@@ -11,6 +11,7 @@ EXTRA_OF_MODULE = {
     "cv2": "sim",
     "skimage": "sim",
     "torch": "edge",
+    "onnxruntime": "edge",
     "scipy": "edge",
     "aiohttp": "edge",
     "plotly": "edge",

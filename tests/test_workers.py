@@ -299,9 +299,13 @@ def test_a_killed_worker_process_is_replaced_and_its_robots_served_meanwhile(tmp
 
             assert wait_for(restarted, 60.0)
             assert wait_for(lambda: owned().get("edge-w1") == set(victim["owned"]), 20.0)
+            # No answer older than max_command_age was applied: each was dropped, as stale or,
+            # the second answer to a seq while a robot moved between workers, as a duplicate.
             for agent in agents:
-                late = sum(age > settings.max_command_age for age in agent.metrics.latencies)
-                assert late <= agent.metrics.dropped["stale"]
+                ages = list(agent.metrics.latencies)
+                late = sum(age > settings.max_command_age for age in ages)
+                assert late <= sum(agent.metrics.dropped.values())
+                assert agent.metrics.accepted <= len(ages) - late
     finally:
         serve.send_signal(signal.SIGTERM)
         assert serve.wait(20.0) == 0, (tmp_path / "serve.log").read_text()[-3000:]
