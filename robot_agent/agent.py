@@ -56,7 +56,7 @@ from common.transport import is_connected, open_session_retrying
 from robot_agent.drivers.base import Driver, GoalPose, SensorFrame
 from robot_agent.latency_guard import LatencyGuard, LatencyGuardSettings
 from robot_agent.recovery import RecoveryMotion, RecoveryMotionParams
-from robot_agent.shield import SafetyShield, planner_verdict, scan_points
+from robot_agent.shield import RECOVERY_STOP_MARGIN, SafetyShield, planner_verdict, scan_points
 from robot_agent.telemetry import GoalTally, RecentRoundTrips, agent_readings
 from robot_agent.watchdog import DEFAULT_COMMAND_TIMEOUT, DEFAULT_MAX_COMMAND_AGE, LatencyWatchdog
 
@@ -81,7 +81,7 @@ class ShieldSettings(BaseModel):
     slow_margin: float = Field(0.05, ge=0, description="Footprint margin for slowing down, m.")
     stop_margin: float = Field(0.02, ge=0, description="Footprint margin for stopping, m.")
     recovery_stop_margin: float = Field(
-        0.005,
+        RECOVERY_STOP_MARGIN,
         ge=0,
         description="Footprint margin for stopping while a recovery motion runs (slow, "
         "bounded, planned on the newest scan), m: at stop_margin a robot whose turn sweeps "
@@ -539,7 +539,8 @@ class RobotAgent:
             shield_state = verdict = "clear"
             if self.shield is not None:
                 asked = (v, w)
-                pose, recovering = (odom.x, odom.y, odom.yaw), self.recovery.running is not None
+                pose = (odom.x, odom.y, odom.yaw)
+                recovering = self.recovery.running is not None
                 v, w, shield_state = self.shield.filter(v, w, pose, recovering)
                 verdict = planner_verdict(asked, (v, w), shield_state, self.shield.limits)
             self._last_verdict = verdict

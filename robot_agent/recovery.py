@@ -45,7 +45,13 @@ from pydantic import BaseModel, Field
 from common.geometry import to_robot_frame, to_world_frame
 from common.messages import LaserScan
 from common.robot import DriveLimits, Footprint
-from robot_agent.shield import HELD_FRACTION, SafetyShield, scan_points
+from robot_agent.shield import (
+    HELD_FRACTION,
+    RECOVERY_STOP_MARGIN,
+    SLOW_MARGIN,
+    SafetyShield,
+    scan_points,
+)
 
 Pose = tuple[float, float, float]
 ARRIVED_M = 0.03  # a back-off target this near is reached
@@ -110,18 +116,18 @@ class RecoveryMotion:
         params: RecoveryMotionParams | None = None,
         limits: DriveLimits | None = None,
         footprint: Footprint | None = None,
-        stop_margin: float = 0.005,
+        stop_margin: float = RECOVERY_STOP_MARGIN,
     ):
         self.params = params or RecoveryMotionParams()
         self.limits = limits or DriveLimits()
-        # The shield's check with the robot's geometry and its margin for recovery motions
-        # (`stop_margin`: ShieldSettings.recovery_stop_margin), to ask only for what it lets
-        # through.
+        # The shield's check with the robot's geometry, asked only with `recovering` (its
+        # margin `stop_margin`: ShieldSettings.recovery_stop_margin), to ask only for what
+        # the shield lets through.
         self._check = SafetyShield(
             footprint,
             self.limits,
-            stop_margin=max(stop_margin, 0.02),
-            slow_margin=max(stop_margin, 0.05),
+            slow_margin=max(stop_margin, SLOW_MARGIN),
+            stop_margin=stop_margin,
             recovery_stop_margin=stop_margin,
         )
         self.trail = PoseTrail(self.params.trail_m, self.params.trail_spacing_m)

@@ -62,6 +62,8 @@ MAX_ARC_SAMPLES = 200
 DEPTH_TOLERANCE = 1e-3
 STEER_STEP = 0.2  # rad/s between the turn rates a refused command may creep on instead
 HELD_FRACTION = 0.05  # of the top speeds: a command slowed below this is a robot held
+SLOW_MARGIN = 0.05  # m, the defaults above
+RECOVERY_STOP_MARGIN = 0.005  # m
 
 
 def scan_points(scan: LaserScan) -> np.ndarray:
@@ -104,10 +106,10 @@ class SafetyShield:
         footprint: Footprint | None = None,
         limits: DriveLimits | None = None,
         horizon_s: float = 1.0,
-        slow_margin: float = 0.05,
+        slow_margin: float = SLOW_MARGIN,
         stop_margin: float = 0.02,
         creep_ratio: float = 0.25,
-        recovery_stop_margin: float = 0.005,
+        recovery_stop_margin: float = RECOVERY_STOP_MARGIN,
     ) -> None:
         margins_ok = 0 <= recovery_stop_margin <= stop_margin <= slow_margin
         if horizon_s <= 0 or not margins_ok or not 0 <= creep_ratio <= 1:

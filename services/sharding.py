@@ -74,7 +74,8 @@ def balanced_owners(
             free = [w for w in ranked[robot] if w not in chosen[robot]]
             # Room may be left only on workers the robot has already: then the least loaded.
             worker = next((w for w in free if load[w] < cap), None)
-            worker = worker or min(free, key=lambda w: load[w])
+            if worker is None:
+                worker = min(free, key=lambda w: load[w])
             load[worker] += 1
             chosen[robot].append(worker)
     return {robot: sorted(ws, key=ranked[robot].index) for robot, ws in chosen.items()}

@@ -89,7 +89,7 @@ class PipelineWorker(ZenohService):
         self.latency_compensation = settings.latency_compensation
         self.gather_budget_s = settings.gather_budget_ms / 1000.0
         self.membership = Membership(
-            self.instance, replicas, self._on_workers_changed, settings.balance_robots
+            self.instance, replicas, self._let_go_of_unowned, settings.balance_robots
         )
         self.admission = Admission(settings.admission)
         self._pairs: SeqPairs[Odometry, LaserScan] = SeqPairs(self.counters)
@@ -130,7 +130,7 @@ class PipelineWorker(ZenohService):
 
     def robot_arrived(self, robot_id: str) -> None:
         if self.membership.robot_arrived(robot_id):  # the shares rebalance
-            self._on_workers_changed()
+            self._let_go_of_unowned()
 
     def health(self) -> dict:
         health = super().health()
@@ -213,8 +213,9 @@ class PipelineWorker(ZenohService):
 
     # --- ownership -------------------------------------------------------------------------
 
-    def _on_workers_changed(self, _workers: frozenset[str] | None = None) -> None:
-        """Let go of the robots this worker no longer owns (no lock held)."""
+    def _let_go_of_unowned(self, _workers: frozenset[str] | None = None) -> None:
+        """Let go of the robots this worker no longer owns, after the workers or the robots
+        changed (no lock held)."""
         with self._lock:
             leaving = self._unowned()
         if leaving:

@@ -17,7 +17,7 @@ import numpy as np
 from common.gridpath import plan_bearing
 from common.messages import ROBOT_RECOVERIES, Waypoint
 from robot_agent.recovery import RecoveryMotion
-from robot_agent.shield import SafetyShield, planner_verdict
+from robot_agent.shield import RECOVERY_STOP_MARGIN, SafetyShield, planner_verdict
 from services.goal_outcome import GoalParams, GoalSupervisor
 from training.env import PolarNavEnv
 
@@ -92,7 +92,9 @@ class _Robot:
 
 
 def recovering_actor(
-    actor: Callable, params: GoalParams | None = None, recovery_stop_margin: float = 0.005
+    actor: Callable,
+    params: GoalParams | None = None,
+    recovery_stop_margin: float = RECOVERY_STOP_MARGIN,
 ) -> Callable:
     """``actor`` as a deployed robot drives it, with the recovery behaviours (held by the
     shield to ``recovery_stop_margin``, ShieldSettings' default)."""
