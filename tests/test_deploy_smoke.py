@@ -55,6 +55,7 @@ from test_deploy_compose import (
     load_compose,
     service_argv,
 )
+from waiting import wait_for
 
 from common import keys
 from common.codec import MessageError, decode
@@ -406,9 +407,15 @@ def test_two_inference_replicas_behind_a_second_router_of_a_mesh(tmp_path):
             stack.start_service(name)
         stack.wait_healthy(EDGE_SERVICES, HEALTHY_WITHIN_S)
         with zenoh.open(observer_config(stack)) as observer:
-            replies = observer.get(keys.service_health_wildcard("inference"), timeout=5.0)
-            instances = {str(reply.ok.key_expr) for reply in replies if reply.ok is not None}
-            assert len(instances) == 2, instances
+            # The healthcheck passes on the first replica up; the second may still be loading.
+            instances: set[str] = set()
+
+            def both_replicas_answer() -> bool:
+                replies = observer.get(keys.service_health_wildcard("inference"), timeout=2.0)
+                instances.update(str(r.ok.key_expr) for r in replies if r.ok is not None)
+                return len(instances) == 2
+
+            assert wait_for(both_replicas_answer, HEALTHY_WITHIN_S, period=0.5), instances
             watch = StatusWatch(observer)
             robot = stack.start_robot(ROBOT_HOSTS[0])
             reached = watch.wait_all({f"sim-{ROBOT_HOSTS[0]}"}, "goal_reached", GOAL_WITHIN_S)
