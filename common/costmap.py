@@ -128,18 +128,21 @@ def _inflate_free(free: np.ndarray, params: CostmapParams) -> np.ndarray:
     """`inflate` of the uint8 mask that is 1 off the obstacles and 0 on them."""
     if free.all():
         return np.zeros(free.shape, np.uint8)
-    dist = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)  # exact, in cells
     table = _inflation_table(
         params.resolution,
         params.inscribed_radius,
         params.inflation_radius,
         params.cost_scaling_factor,
     )
+    reach = _reach_lookup(table.tobytes())
+    if reach is not None:
+        return _inflate_within_reach(free, reach)
+    dist = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)  # exact, in cells
     steps = np.multiply(dist, _LUT_STEPS, out=dist)
     np.minimum(steps, len(table) - 1, out=steps)
     if len(table) <= 256:
-        # The usual case: an 8-bit index, one table lookup in OpenCV. Distance 0 is an
-        # obstacle cell (any other is 1 cell or more), so the table's first entry is LETHAL.
+        # An 8-bit index, one table lookup in OpenCV. Distance 0 is an obstacle cell (any
+        # other is 1 cell or more), so the table's first entry is LETHAL.
         return cv2.LUT(steps.astype(np.uint8), _lut256(table))
     cost = table[steps.astype(np.int32)]
     cost[free == 0] = LETHAL
@@ -157,6 +160,62 @@ def _lut256_cached(table_bytes: bytes) -> np.ndarray:
 def _lut256(table: np.ndarray) -> np.ndarray:
     """`table` padded to the 256 entries cv2.LUT takes, entry 0 (an obstacle cell) LETHAL."""
     return _lut256_cached(table.tobytes())
+
+
+@dataclass(frozen=True)
+class _ReachLookup:
+    """What `_inflate_within_reach` needs of one inflation table."""
+
+    cells: int  # the farthest whole-cell offset that can still have a cost
+    cost_of_squared: np.ndarray  # uint8[256]: cost by squared distance in cells (255: far)
+    square: np.ndarray  # uint8[256]: n * n, 255 from 16 on
+
+
+@lru_cache(maxsize=16)
+def _reach_lookup(table_bytes: bytes) -> _ReachLookup | None:
+    """The lookup when every cost lies within a squared distance below 255 cells (the
+    defaults': 101, 10 cells), else None. Its costs are the distance transform's: the same
+    float32 square root, scaling and truncation, so both paths give the same grid."""
+    table = np.frombuffer(table_bytes, np.uint8)
+    if len(table) > 256:
+        return None
+    squared = np.arange(256, dtype=np.float32)
+    steps = np.minimum(np.sqrt(squared) * np.float32(_LUT_STEPS), np.float32(len(table) - 1))
+    index = steps.astype(np.uint8)
+    if index[255] != len(table) - 1:  # a cost beyond the saturated 255: too far to reach
+        return None
+    cost_of_squared = _lut256(table)[index]
+    costly = np.flatnonzero(index < len(table) - 1)
+    cells = math.isqrt(int(costly[-1]))
+    square = np.minimum(np.arange(256) ** 2, 255).astype(np.uint8)
+    return _ReachLookup(cells, cost_of_squared, square)
+
+
+def _inflate_within_reach(free: np.ndarray, reach: _ReachLookup) -> np.ndarray:
+    """Exact inflation from squared distances bounded to the table's reach.
+
+    The squared distance to the nearest obstacle is the minimum over the columns within
+    reach of (column offset^2 + that column's distance to its nearest obstacle^2): first
+    the distance along each column (by doubling shifts, each `s` cells at cost `s`), then
+    the minimum across the columns within reach, all in saturating uint8 arithmetic (255:
+    farther than any cost reaches). A few dozen vector operations instead of the full
+    Euclidean transform, and exactly its costs wherever there is a cost.
+    """
+    rows, cols = free.shape
+    along = cv2.multiply(free, 255)  # 0 on obstacles, 255 ("far") elsewhere
+    shift = 1
+    while shift <= reach.cells and shift < rows:
+        cv2.min(along[shift:], cv2.add(along[:-shift], shift), dst=along[shift:])
+        cv2.min(along[:-shift], cv2.add(along[shift:], shift), dst=along[:-shift])
+        shift *= 2
+    # Rows of the transposed array are the columns: the offsets across are row slices.
+    along_sq = cv2.transpose(cv2.LUT(along, reach.square))
+    squared = along_sq.copy()
+    for offset in range(1, min(reach.cells, cols - 1) + 1):
+        extra = offset * offset
+        cv2.min(squared[offset:], cv2.add(along_sq[:-offset], extra), dst=squared[offset:])
+        cv2.min(squared[:-offset], cv2.add(along_sq[offset:], extra), dst=squared[:-offset])
+    return cv2.LUT(cv2.transpose(squared), reach.cost_of_squared)
 
 
 _SHIFT = 4  # fixed-point bits for sub-cell polygon vertices

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 
@@ -105,6 +106,41 @@ def test_inflation_takes_the_nearest_obstacle():
     assert cost[20, 13] == cost[20, 27] == 177  # 0.2 m from the nearer one
     assert cost[20, 20] == 0  # 0.55 m from both
     assert not inflate(np.zeros((5, 5), bool), params()).any()
+
+
+def euclidean_inflation(lethal: np.ndarray, p: CostmapParams) -> np.ndarray:
+    """costmap_2d's inflation from the exact Euclidean distance of every cell, cell by
+    cell: the definition the fast inflation must reproduce."""
+    free = (~lethal).astype(np.uint8)
+    if free.all():
+        return np.zeros(lethal.shape, np.uint8)
+    cells = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)  # float32
+    r_ins, r_inf = p.inscribed_radius, p.inflation_radius
+    d = np.floor(cells * np.float32(16)).astype(np.float64) / 16 * p.resolution  # 1/16 cells
+    decay = np.floor(252 * np.exp(-p.cost_scaling_factor * np.maximum(d - r_ins, 0.0)))
+    cost = np.where(d <= r_inf, decay, 0.0)
+    cost[d > max(r_inf, r_ins)] = 0
+    cost[d <= r_ins] = INSCRIBED
+    cost[lethal] = LETHAL
+    return cost.astype(np.uint8)
+
+
+@pytest.mark.parametrize(
+    ("inflation_radius", "resolution", "k"),
+    [(0.5, 0.05, 0.5), (0.5, 0.05, 10.0), (0.3, 0.1, 3.0), (0.8, 0.05, 0.5), (1.2, 0.025, 1.0)],
+)
+def test_inflation_equals_the_euclidean_definition_on_random_grids(inflation_radius, resolution, k):
+    """Within reach of a few dozen cells inflation is computed from bounded squared
+    distances, beyond that (1.2 m at 2.5 cm) from the full distance transform: both give
+    the costs of the exact Euclidean distance, cell for cell."""
+    p = params(inflation_radius=inflation_radius, resolution=resolution, cost_scaling_factor=k)
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        shape = (int(rng.integers(1, 120)), int(rng.integers(1, 120)))
+        lethal = rng.random(shape) < rng.choice([0.001, 0.02, 0.3])
+        if rng.random() < 0.5:  # a wall, as scans mark them
+            lethal[int(rng.integers(shape[0])), :] = True
+        np.testing.assert_array_equal(inflate(lethal, p), euclidean_inflation(lethal, p))
 
 
 # -- marking ---------------------------------------------------------------------------
