@@ -6,7 +6,9 @@ drops every stale command); refusing the robots beyond capacity keeps the others
 A worker's capacity is `max_robots` when set, else what its measured cost per tick allows:
 `utilisation` of a tick period (`tick_period_s`, the robots' scan period) divided by the
 cost, the wall time from taking a batch of ticks to sending its commands per tick, over
-the recent batches (`COST_MEMORY_BATCHES`, exponentially forgotten). That is the cost at
+the last few seconds (`cost_memory_s`, exponentially forgotten in time: a memory of a few
+hundred ticks follows the planner process's bursts and the collector's pauses, and a
+capacity that follows them releases and re-admits robots for nothing). That is the cost at
 the current load: a batch's forward pass has a fixed part, shared by more ticks as the
 load grows, so the capacity rises with the robots admitted until the worker spends
 `utilisation` of its time on them, and no further: a worker near 100% busy answers late
@@ -28,12 +30,12 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 
 from pydantic import BaseModel, Field
 
 from common.robot import CONTROL_PERIOD_S
 
-COST_MEMORY_BATCHES = 100.0  # batches the cost remembers (exponential forgetting)
 RELEASE_MARGIN = 0.05  # admitted robots are released only beyond capacity * (1 + this)
 
 
@@ -52,6 +54,9 @@ class AdmissionParams(BaseModel):
     retry_after_s: float = Field(
         1.0, gt=0, description="What a refusal tells the robot: ask again after this, s."
     )
+    cost_memory_s: float = Field(
+        5.0, gt=0, description="Time constant of the measured cost's exponential average, s."
+    )
 
 
 class Admission:
@@ -61,9 +66,9 @@ class Admission:
         self.params = params or AdmissionParams()
         self._lock = threading.Lock()
         self._admitted: dict[str, None] = {}  # insertion-ordered set
-        self._keep = 1.0 - 1.0 / COST_MEMORY_BATCHES
-        self._batch_s = 0.0  # recent batches' wall time, exponentially weighted
+        self._batch_s = 0.0  # recent batches' wall time, exponentially weighted in time
         self._ticks = 0.0  # and their ticks
+        self._recorded_at: float | None = None  # when the last batch was accounted
 
     @property
     def cost_s(self) -> float | None:
@@ -106,14 +111,19 @@ class Admission:
         with self._lock:
             self._admitted.pop(robot_id, None)
 
-    def record_cost(self, seconds: float, robots: int) -> list[str]:
-        """Account one batch of `robots` ticks that took `seconds`; the robots released
-        because the capacity fell below the robots admitted, last admitted first."""
+    def record_cost(self, seconds: float, robots: int, now: float | None = None) -> list[str]:
+        """Account one batch of `robots` ticks that took `seconds`, ending at `now`
+        (time.monotonic() if None); the robots released because the capacity fell below the
+        robots admitted, last admitted first."""
         if robots <= 0:
             return []
+        now = time.monotonic() if now is None else now
         with self._lock:
-            self._batch_s = self._keep * self._batch_s + seconds
-            self._ticks = self._keep * self._ticks + robots
+            elapsed = 0.0 if self._recorded_at is None else max(0.0, now - self._recorded_at)
+            keep = math.exp(-elapsed / self.params.cost_memory_s)
+            self._recorded_at = now
+            self._batch_s = keep * self._batch_s + seconds
+            self._ticks = keep * self._ticks + robots
             capacity = self._capacity()
             if capacity is None or len(self._admitted) <= capacity * (1.0 + RELEASE_MARGIN):
                 return []

@@ -332,14 +332,25 @@ def test_admission_is_first_come_first_served_up_to_a_fixed_capacity():
     assert admission.would_admit("d") and admission.admitted == ["c"]
 
 
+def _record_batches(
+    admission: Admission, cost_s: float, seconds: float, start: float, per_second: int = 100
+) -> tuple[list[str], float]:
+    """Batches of one tick costing `cost_s` each, `per_second` of them for `seconds` from
+    `start` (on the admission's clock); the robots they released and the time they end."""
+    released: list[str] = []
+    count = round(seconds * per_second)
+    for k in range(1, count + 1):
+        released += admission.record_cost(cost_s, 1, now=start + k / per_second)
+    return released, start + count / per_second
+
+
 def test_admission_capacity_follows_the_measured_cost_and_sheds_the_last_admitted():
     admission = Admission(AdmissionParams(utilisation=0.8, tick_period_s=0.2))
     robots = [f"r{k}" for k in range(20)]
     assert all(admission.admit(r) for r in robots)  # no cost measured yet: all welcome
-    assert admission.record_cost(0.010 * 4, 4) == robots[16:]  # 10 ms a tick: 0.16 s / 16
+    assert admission.record_cost(0.010 * 4, 4, now=0.0) == robots[16:]  # 0.16 s / 10 ms
     assert admission.capacity == 16 and not admission.admit("late")
-    for _ in range(600):  # the cost falls to 5 ms: room for 32
-        admission.record_cost(0.005, 1)
+    _record_batches(admission, 0.005, seconds=6.0, start=0.0)  # 5 ms a tick: room for 32
     assert admission.capacity in (31, 32) and admission.admit("late")  # the average, from above
 
 
@@ -347,28 +358,41 @@ def test_admission_counts_ticks_at_the_batches_they_came_in():
     # The cost is the batches' time per tick: batches of 4 ticks at 8 ms (a forward pass
     # shared by 4) cost 2 ms a tick, so one core's 0.16 s of a period holds 80 robots.
     admission = Admission(AdmissionParams(utilisation=0.8, tick_period_s=0.2))
-    for _ in range(50):
-        admission.record_cost(0.008, 4)
+    for k in range(50):
+        admission.record_cost(0.008, 4, now=k * 0.01)
     assert admission.cost_s == pytest.approx(0.002) and admission.capacity == 80
 
 
 def test_a_cost_that_wavers_around_the_capacity_does_not_release_robots():
     admission = Admission(AdmissionParams(utilisation=0.8, tick_period_s=0.2))
     robots = [f"r{k}" for k in range(40)]
-    admission.record_cost(0.004, 1)  # capacity 40
+    admission.record_cost(0.004, 1, now=0.0)  # capacity 40
     assert all(admission.admit(r) for r in robots)
     # 2.5% dearer: capacity 39, one robot "too many", within the release margin: kept, but
     # nobody new is admitted.
-    for _ in range(400):
-        assert admission.record_cost(0.0041, 1) == []
-    assert admission.capacity == 39 and not admission.admit("new")
+    kept, now = _record_batches(admission, 0.0041, seconds=40.0, start=0.0)
+    assert kept == [] and admission.capacity == 39 and not admission.admit("new")
     assert admission.admitted == robots
-    # Twice as dear: capacity 20; as the cost climbs, the robots admitted last go first.
-    released = []
-    for _ in range(400):
-        released += admission.record_cost(0.008, 1)
+    # Twice as dear for good: capacity 20; as the cost climbs, the robots admitted last go
+    # first.
+    released, _ = _record_batches(admission, 0.008, seconds=40.0, start=now)
     assert admission.capacity == 20 and admission.admitted == robots[:20]
     assert sorted(released) == sorted(robots[20:]) and set(released[:2]) == set(robots[-2:])
+
+
+def test_a_burst_of_dear_batches_shorter_than_the_memory_releases_nobody():
+    # A planner burst or a collection makes a fifth of a second's batches three times as
+    # dear: the capacity is the last seconds' cost, so the robots stay; a rise that lasts
+    # several memories does release them.
+    params = AdmissionParams(utilisation=0.8, tick_period_s=0.2, cost_memory_s=5.0)
+    admission = Admission(params)
+    _, now = _record_batches(admission, 0.004, seconds=30.0, start=0.0, per_second=200)
+    robots = [f"r{k}" for k in range(36)]
+    assert admission.capacity == 40 and all(admission.admit(r) for r in robots)
+    released, now = _record_batches(admission, 0.012, seconds=0.2, start=now, per_second=200)
+    assert released == [] and admission.capacity >= 36 and admission.admitted == robots
+    released, _ = _record_batches(admission, 0.008, seconds=30.0, start=now, per_second=200)
+    assert admission.capacity == 20 and sorted(released) == sorted(robots[20:])
 
 
 @pytest.mark.timeout(120)
