@@ -184,6 +184,7 @@ class AgentMetrics:
     accepted: int = 0
     rejected: int = 0  # malformed payloads and commands naming another robot
     refusals: int = 0  # scans the edge refused to plan for (past its capacity)
+    scans_held: int = 0  # scans not sent while a refusal's retry_after_s ran
     dropped: Counter[str] = field(default_factory=Counter)  # watchdog reasons + unknown_scan
     latencies: deque[float] = field(default_factory=lambda: deque(maxlen=LATENCY_SAMPLES))
     watchdog_durations: Counter[str] = field(default_factory=Counter)  # s in each state
@@ -202,6 +203,7 @@ class AgentMetrics:
             "accepted": self.accepted,
             "rejected": self.rejected,
             "refusals": self.refusals,
+            "scans_held": self.scans_held,
             "dropped": dict(self.dropped),
             "latency_ms": percentiles_ms(self.latencies, (50, 95, 99), with_max=True),
             "watchdog_s": {k: round(v, 3) for k, v in self.watchdog_durations.items()},
@@ -250,6 +252,11 @@ class RobotAgent:
         self._seq = 0
         self._services_alive: set[str] = set()
         self._refused = False  # the edge refused our latest scans; no command since
+        # Refused twice with no command between (no other worker serves us): no scan is sent
+        # before this (monotonic s), so a full edge is asked again once per retry_after_s
+        # instead of being sent every tick.
+        self._quiet_until = 0.0
+        self._refusal_unanswered = False  # a refusal came and no command since
         # Unique across restarts of this agent: the edge replans on a goal_id it has not seen.
         self._goal_id = time.time_ns() // 1_000_000
         self._goal: GoalPose | None = None
@@ -389,16 +396,19 @@ class RobotAgent:
             )
             self._shield_verdict = "clear"
             scan_msg = frame.geometry.to_laserscan(self.robot_id, seq, frame.stamp, frame.ranges)
-            # Registered before sending: the answer may come back before put() returns.
-            self._sent[seq] = frame.stamp
-            if len(self._sent) > SENT_SCANS_KEPT:
-                self._sent.popitem(last=False)
             # The scan as points once, for the shield and the recovery motions (both read it).
             points, pose = scan_points(scan_msg), (odom.x, odom.y, odom.yaw)
             points.flags.writeable = False
             if self.shield is not None:
                 self.shield.set_points(points, pose)
             self.recovery.set_points(points, pose)
+            if time.monotonic() < self._quiet_until:
+                self.metrics.scans_held += 1
+                return
+            # Registered before sending: the answer may come back before put() returns.
+            self._sent[seq] = frame.stamp
+            if len(self._sent) > SENT_SCANS_KEPT:
+                self._sent.popitem(last=False)
             self.metrics.scans_sent += 1
         self._odom_pub.put(encode(odom_msg))
         self._scan_pub.put(encode(scan_msg))
@@ -419,6 +429,7 @@ class RobotAgent:
             if reason is None:
                 self.metrics.accepted += 1
                 self._refused = False
+                self._quiet_until, self._refusal_unanswered = 0.0, False
             else:
                 self.metrics.dropped[reason] += 1
             count = self.metrics.dropped[reason] if reason is not None else 0
@@ -433,7 +444,9 @@ class RobotAgent:
 
     def _on_refusal(self, sample: zenoh.Sample) -> None:
         """The edge will not plan for us now: say so in the status; the watchdog stops the
-        robot as no command comes, and every next scan asks again."""
+        robot as no command comes. A second refusal with no command since (no other worker
+        answers us: replicas per robot) holds the scans back for its `retry_after_s`."""
+        now = time.monotonic()
         try:
             refusal = decode(sample.payload, Refusal)
         except MessageError as err:
@@ -444,6 +457,9 @@ class RobotAgent:
                 return  # not an answer to a scan of ours
             self.metrics.refusals += 1
             self._refused = True
+            if self._refusal_unanswered:
+                self._quiet_until = now + refusal.retry_after_s
+            self._refusal_unanswered = True
             count = self.metrics.refusals
         self._wake.set()
         self._warn(

@@ -176,7 +176,7 @@ def _router(endpoint: str) -> Iterator[None]:
 
 @contextmanager
 def _worker(
-    router: str, name: str, admission: AdmissionParams | None = None
+    router: str, name: str, admission: AdmissionParams | None = None, replicas: int = 1
 ) -> Iterator[PipelineWorker]:
     settings = EdgeSettings(
         zenoh=ZenohSettings(mode="client", listen=[], connect=[router]),
@@ -188,7 +188,12 @@ def _worker(
     stages = make_stages(settings, SERVICE_NAMES)
     with open_session(settings.zenoh) as session:
         worker = PipelineWorker(
-            session, stages["costmap"], stages["waypoint"], stages["inference"], settings
+            session,
+            stages["costmap"],
+            stages["waypoint"],
+            stages["inference"],
+            settings,
+            replicas,
         ).start()
         try:
             yield worker
@@ -412,15 +417,16 @@ def test_a_full_worker_refuses_the_robots_beyond_its_capacity_and_keeps_the_othe
         assert wait_for(lambda: len(served()) == 3 and len(refused()) == 3, 20.0)
         assert served() == set(worker.admission.admitted)
         starts = {r: world.robot(r).pose for r in refused()}
-        before = {r: agents[r].metrics.refusals for r in refused()}
-        unheard = worker.counters.snapshot()["refused_unheard"]
-        time.sleep(2.0)  # two retry periods: one refusal each, the ticks between not decoded
+        before = {r: agents[r].metrics.summary() for r in refused()}
+        time.sleep(2.0)  # two retry periods: one refusal each, the ticks between held back
         for r in refused():
-            assert agents[r].state == "edge_full" and agents[r].metrics.accepted == 0
-            assert 1 <= agents[r].metrics.refusals - before[r] <= 3
+            now = agents[r].metrics.summary()
+            assert agents[r].state == "edge_full" and now["accepted"] == 0
+            assert 1 <= now["refusals"] - before[r]["refusals"] <= 3
+            # 5 Hz ticks: about one sent a second, to ask again; the others not sent at all.
+            assert now["scans_sent"] - before[r]["scans_sent"] <= 4
+            assert now["scans_held"] - before[r]["scans_held"] >= 5
             assert world.robot(r).pose == starts[r]
-        # 5 Hz ticks, about 2 refused a second: the rest of the refused robots' ticks unheard.
-        assert worker.counters.snapshot()["refused_unheard"] - unheard >= 3 * 6
         for r in served():  # fresh answers; any late one (a loaded machine) dropped, not applied
             ages = list(agents[r].metrics.latencies)
             late = sum(age > settings.max_command_age for age in ages)
@@ -432,6 +438,33 @@ def test_a_full_worker_refuses_the_robots_beyond_its_capacity_and_keeps_the_othe
         agents[leaving].stop()
         assert wait_for(lambda: len(served() & waiting) == 1, 10.0)
         assert worker.counters.snapshot()["refused"] > 0
+
+
+@pytest.mark.timeout(120)
+def test_a_robot_refused_by_one_of_its_replicas_keeps_sending_to_the_other():
+    # Two replicas per robot: worker "wa" takes one robot, "wb" any number. The robot that
+    # "wa" refuses is still answered by "wb": its agent must not hold its scans back.
+    endpoint = loopback_endpoint()
+    robots = ROBOTS[:2]
+    with ExitStack() as stack:
+        stack.enter_context(_router(endpoint))
+        full = stack.enter_context(_worker(endpoint, "wa", AdmissionParams(max_robots=1), 2))
+        stack.enter_context(_worker(endpoint, "wb", None, 2))
+        world = stack.enter_context(SimWorld.from_scenario("open", robot_ids=robots))
+        settings = AgentSettings(
+            zenoh=AgentZenohSettings(mode="client", connect=[endpoint]), connect_timeout_s=WAIT_S
+        )
+        agents = {r: stack.enter_context(RobotAgent(r, world.robot(r), settings)) for r in robots}
+        assert wait_for(lambda: len(full.admission.admitted) == 1, 20.0)
+        (refused,) = set(robots) - set(full.admission.admitted)
+        metrics = agents[refused].metrics
+        assert wait_for(lambda: metrics.refusals >= 1 and metrics.accepted > 5, 20.0)
+        before = metrics.summary()
+        time.sleep(2.0)
+        now = metrics.summary()
+        assert now["refusals"] > before["refusals"]  # "wa" still refuses it, once a second
+        assert now["scans_held"] == before["scans_held"]
+        assert now["accepted"] - before["accepted"] >= 5  # and "wb" answers its every tick
 
 
 def test_the_edges_health_asks_for_its_workers_or_else_the_three_services():
