@@ -163,11 +163,19 @@ def test_with_a_map_the_edge_gets_the_pose_from_map_to_odom_and_the_odometry():
 
 def test_goals_in_another_frame_are_transformed_or_refused_with_a_clear_error():
     logs: list[Log] = []
-    with lone_driver({}) as driver, spinning_node("test_goals") as node:
-        # /rosout keeps its latest lines for late joiners (transient local): none is missed.
+
+    def listen_to_rosout(node) -> None:  # before the node spins: in its first wait set
         node.create_subscription(Log, "/rosout", logs.append, ROSOUT_QOS)
+
+    # The listener first, then the agent's node: its /rosout writer is discovered as it comes
+    # up, never while this node's executor is already waiting without the reader.
+    with spinning_node("test_goals", listen_to_rosout) as node, lone_driver({}) as driver:
         goals = node.create_publisher(PoseStamped, "goal_pose", 1)
         assert wait_until(lambda: goals.get_subscription_count() > 0, deadline())
+        agent_logs = lambda: any(  # noqa: E731
+            info.node_name == "sacp_agent" for info in node.get_publishers_info_by_topic("/rosout")
+        )
+        assert wait_until(agent_logs, deadline()), "the agent's /rosout writer is not seen"
 
         def goal(frame: str, x: float, y: float) -> PoseStamped:
             msg = PoseStamped()
