@@ -13,7 +13,6 @@ import pytest
 from geometry_msgs.msg import PoseStamped, TransformStamped
 from nav_msgs.msg import Odometry
 from netutil import loopback_endpoint
-from rcl_interfaces.msg import Log
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from ros2util import (
     ROS2_MARKS,
@@ -40,9 +39,6 @@ pytestmark = [pytest.mark.timeout(40), *ROS2_MARKS]
 
 STATIC_QOS = QoSProfile(
     depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
-)
-ROSOUT_QOS = QoSProfile(
-    depth=1000, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
 )
 MAP_FROM_ODOM = Pose2D(2.0, -1.0, math.pi / 2)
 
@@ -161,21 +157,19 @@ def test_with_a_map_the_edge_gets_the_pose_from_map_to_odom_and_the_odometry():
         assert close(Pose2D(latest.x, latest.y, latest.yaw), expected, tol=0.02), latest
 
 
-def test_goals_in_another_frame_are_transformed_or_refused_with_a_clear_error():
-    logs: list[Log] = []
+def test_goals_in_another_frame_are_transformed_or_refused_with_a_clear_error(capfd):
+    console: list[str] = []  # the agent node's log lines, as ROS prints them
 
-    def listen_to_rosout(node) -> None:  # before the node spins: in its first wait set
-        node.create_subscription(Log, "/rosout", logs.append, ROSOUT_QOS)
+    def refusals() -> int:
+        console.extend(capfd.readouterr().err.splitlines())
+        return sum(
+            "[sacp_agent]" in line and "goal refused" in line and "'elsewhere'" in line
+            for line in console
+        )
 
-    # The listener first, then the agent's node: its /rosout writer is discovered as it comes
-    # up, never while this node's executor is already waiting without the reader.
-    with spinning_node("test_goals", listen_to_rosout) as node, lone_driver({}) as driver:
+    with spinning_node("test_goals") as node, lone_driver({}) as driver:
         goals = node.create_publisher(PoseStamped, "goal_pose", 1)
         assert wait_until(lambda: goals.get_subscription_count() > 0, deadline())
-        agent_logs = lambda: any(  # noqa: E731
-            info.node_name == "sacp_agent" for info in node.get_publishers_info_by_topic("/rosout")
-        )
-        assert wait_until(agent_logs, deadline()), "the agent's /rosout writer is not seen"
 
         def goal(frame: str, x: float, y: float) -> PoseStamped:
             msg = PoseStamped()
@@ -184,12 +178,6 @@ def test_goals_in_another_frame_are_transformed_or_refused_with_a_clear_error():
             msg.pose.orientation = convert.quaternion_of(0.0)
             return msg
 
-        def refusals() -> int:
-            return sum(
-                m.name == "sacp_agent" and "goal refused" in m.msg and "'elsewhere'" in m.msg
-                for m in logs
-            )
-
         # Sent again each second until one is refused: a first sample can be lost while DDS
         # still matches the agent's reader (it was, once, in CI's busiest minute).
         sent, end = 0, deadline()
@@ -197,9 +185,9 @@ def test_goals_in_another_frame_are_transformed_or_refused_with_a_clear_error():
             goals.publish(goal("elsewhere", 3.0, 1.0))
             sent += 1
             wait_until(lambda: refusals() > 0, min(end, time.monotonic() + 1.0))
-        assert refusals() > 0, [m.msg for m in logs]
+        assert refusals() > 0, console
         assert driver.goal() is None, "a goal TF cannot place is not used"
-        refused = sum("goal refused" in m.msg for m in logs)
+        refused = sum("goal refused" in line for line in console)
         assert 1 <= refused <= sent, "one error per goal sent, never more"
 
         # map -> odom known: a goal in map is carried into odom, where the edge plans.
