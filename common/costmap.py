@@ -168,7 +168,9 @@ class _ReachLookup:
 
     cells: int  # the farthest whole-cell offset that can still have a cost
     cost_of_squared: np.ndarray  # uint8[256]: cost by squared distance in cells (255: far)
-    square: np.ndarray  # uint8[256]: n * n, 255 from 16 on
+
+
+_SATURATED_SQUARE = np.minimum(np.arange(256) ** 2, 255).astype(np.uint8)  # n*n, 255 from 16
 
 
 @lru_cache(maxsize=16)
@@ -187,8 +189,7 @@ def _reach_lookup(table_bytes: bytes) -> _ReachLookup | None:
     cost_of_squared = _lut256(table)[index]
     costly = np.flatnonzero(index < len(table) - 1)
     cells = math.isqrt(int(costly[-1]))
-    square = np.minimum(np.arange(256) ** 2, 255).astype(np.uint8)
-    return _ReachLookup(cells, cost_of_squared, square)
+    return _ReachLookup(cells, cost_of_squared)
 
 
 def _inflate_within_reach(free: np.ndarray, reach: _ReachLookup) -> np.ndarray:
@@ -209,7 +210,7 @@ def _inflate_within_reach(free: np.ndarray, reach: _ReachLookup) -> np.ndarray:
         cv2.min(along[:-shift], cv2.add(along[shift:], shift), dst=along[:-shift])
         shift *= 2
     # Rows of the transposed array are the columns: the offsets across are row slices.
-    along_sq = cv2.transpose(cv2.LUT(along, reach.square))
+    along_sq = cv2.transpose(cv2.LUT(along, _SATURATED_SQUARE))
     squared = along_sq.copy()
     for offset in range(1, min(reach.cells, cols - 1) + 1):
         extra = offset * offset

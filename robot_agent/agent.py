@@ -56,6 +56,7 @@ from common.transport import is_connected, open_session_retrying
 from robot_agent.drivers.base import Driver, GoalPose, SensorFrame
 from robot_agent.latency_guard import LatencyGuard, LatencyGuardSettings
 from robot_agent.recovery import RecoveryMotion, RecoveryMotionParams
+from robot_agent.refusal import RefusalBackoff
 from robot_agent.shield import RECOVERY_STOP_MARGIN, SafetyShield, planner_verdict, scan_points
 from robot_agent.telemetry import GoalTally, RecentRoundTrips, agent_readings
 from robot_agent.watchdog import DEFAULT_COMMAND_TIMEOUT, DEFAULT_MAX_COMMAND_AGE, LatencyWatchdog
@@ -251,12 +252,7 @@ class RobotAgent:
         self._sent: OrderedDict[int, float] = OrderedDict()  # seq -> stamp of recent scans
         self._seq = 0
         self._services_alive: set[str] = set()
-        self._refused = False  # the edge refused our latest scans; no command since
-        # Refused twice with no command between (no other worker serves us): no scan is sent
-        # before this (monotonic s), so a full edge is asked again once per retry_after_s
-        # instead of being sent every tick.
-        self._quiet_until = 0.0
-        self._refusal_unanswered = False  # a refusal came and no command since
+        self._refusals = RefusalBackoff()  # refused by a full edge: held scans (monotonic s)
         # Unique across restarts of this agent: the edge replans on a goal_id it has not seen.
         self._goal_id = time.time_ns() // 1_000_000
         self._goal: GoalPose | None = None
@@ -402,7 +398,7 @@ class RobotAgent:
             if self.shield is not None:
                 self.shield.set_points(points, pose)
             self.recovery.set_points(points, pose)
-            if time.monotonic() < self._quiet_until:
+            if self._refusals.holds(time.monotonic()):
                 self.metrics.scans_held += 1
                 return
             # Registered before sending: the answer may come back before put() returns.
@@ -428,8 +424,7 @@ class RobotAgent:
             reason = self._judge(cmd, now)
             if reason is None:
                 self.metrics.accepted += 1
-                self._refused = False
-                self._quiet_until, self._refusal_unanswered = 0.0, False
+                self._refusals.command()
             else:
                 self.metrics.dropped[reason] += 1
             count = self.metrics.dropped[reason] if reason is not None else 0
@@ -444,8 +439,7 @@ class RobotAgent:
 
     def _on_refusal(self, sample: zenoh.Sample) -> None:
         """The edge will not plan for us now: say so in the status; the watchdog stops the
-        robot as no command comes. A second refusal with no command since (no other worker
-        answers us: replicas per robot) holds the scans back for its `retry_after_s`."""
+        robot as no command comes, and the scans are held back as robot_agent.refusal says."""
         now = time.monotonic()
         try:
             refusal = decode(sample.payload, Refusal)
@@ -456,10 +450,7 @@ class RobotAgent:
             if refusal.robot_id != self.robot_id or self._sent.get(refusal.seq) != refusal.stamp:
                 return  # not an answer to a scan of ours
             self.metrics.refusals += 1
-            self._refused = True
-            if self._refusal_unanswered:
-                self._quiet_until = now + refusal.retry_after_s
-            self._refusal_unanswered = True
+            self._refusals.refusal(now, refusal.retry_after_s)
             count = self.metrics.refusals
         self._wake.set()
         self._warn(
@@ -619,7 +610,7 @@ class RobotAgent:
         self, watchdog_state: str, shield_state: str, x: float, y: float
     ) -> StatusState:
         """One state for operators: a stop's cause first, then the shield, then the goal."""
-        if self._refused and watchdog_state != "stopped_session":
+        if self._refusals.refused and watchdog_state != "stopped_session":
             return "edge_full"
         if watchdog_state in STOPPED_STATES:
             return watchdog_state

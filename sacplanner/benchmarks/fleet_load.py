@@ -6,9 +6,8 @@ liveliness token, sends its goal and planner choice and re-sends them every
 stamped with the robot clock (``time.monotonic()``) at sending. Commands are matched to the
 scan they answer by seq and echoed stamp, as the agent matches them, and timed the way the
 agent's watchdog times them: arrival minus echoed stamp. A Refusal (an edge past its
-capacity) answering a scan marks its robot refused, and, as the agent does, a second
-refusal with no command for the robot since holds its ticks back for the refusal's
-`retry_after_s`; the ticks it holds count as sent and unanswered.
+capacity) answering a scan marks its robot refused, and its ticks are held back as the
+agent holds them (robot_agent.refusal); the ticks it holds count as sent and unanswered.
 
 So that the generator costs far less than the edge it loads, everything that can be is done
 before the run: each recording's ticks are encoded once, all but the robot id, seq and
@@ -37,6 +36,7 @@ from common import keys
 from common.codec import MessageError, decode, encode
 from common.messages import Refusal, VelocityCommand
 from common.stats import percentiles_ms
+from robot_agent.refusal import RefusalBackoff
 from robot_agent.watchdog import DEFAULT_MAX_COMMAND_AGE
 from sim.recording import Recording
 
@@ -206,8 +206,13 @@ class VirtualFleet:
         self._lag = np.full(shape, np.nan)
         self._rtt = np.full(shape, np.nan)
         self._refused = np.full(shape, np.nan)  # from scan to refusal, s
-        self._quiet_until = np.zeros(len(robots))  # refused: no tick sent before this
-        self._refusal_unanswered = np.zeros(len(robots), dtype=bool)  # no command since
+        self._refusals = [RefusalBackoff() for _ in robots]  # touched by the callbacks only
+        # Each robot's answer keys, so an answer finds its robot without parsing its key.
+        self._backoff_of = {
+            keys.robot_key(robot.robot_id, topic, prefix=prefix): self._refusals[robot.index]
+            for robot in robots
+            for topic in (keys.Topic.CMD_VEL, keys.Topic.REFUSAL)
+        }
         self._traces: list[tuple[int, int, list]] = []
         # (arrival, message type, key, payload) of answers not yet looked at
         self._inbox: deque[tuple[float, type, str, bytes]] = deque()
@@ -305,7 +310,7 @@ class VirtualFleet:
         odom, scan = robot.payloads(seq, stamp)
         self._sent[robot.index, seq] = stamp  # before sending: the answer may beat put()
         self._lag[robot.index, seq] = stamp - due
-        if stamp < self._quiet_until[robot.index]:
+        if self._refusals[robot.index].holds(stamp):
             return  # held, as the agent holds it: counted sent, never answered
         odom_pub.put(odom)
         scan_pub.put(scan)
@@ -322,31 +327,23 @@ class VirtualFleet:
         now = time.monotonic()
         key = str(sample.key_expr)
         self._inbox.append((now, VelocityCommand, key, sample.payload.to_bytes()))
-        index = self._index_of(key)
-        if index is not None:
-            self._refusal_unanswered[index] = False
+        backoff = self._backoff_of.get(key)
+        if backoff is not None:
+            backoff.command()
 
     def _on_refusal(self, sample: zenoh.Sample) -> None:
         """Kept for the figures, and decoded at once: the robot holds its ticks."""
         now = time.monotonic()
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
         self._inbox.append((now, Refusal, key, payload))
-        index = self._index_of(key)
-        if index is None:
+        backoff = self._backoff_of.get(key)
+        if backoff is None:
             return
         try:
             refusal = decode(payload, Refusal)
         except MessageError:
             return  # counted as rejected when the figures are drained
-        if self._refusal_unanswered[index]:
-            self._quiet_until[index] = now + refusal.retry_after_s
-        self._refusal_unanswered[index] = True
-
-    def _index_of(self, key: str) -> int | None:
-        try:
-            return self._by_id.get(keys.parse_robot_id(key, prefix=self.prefix))
-        except ValueError:
-            return None
+        backoff.refusal(now, refusal.retry_after_s)
 
     def _drain(self) -> None:
         """Decode and match the answers that came since the last call, in arrival order."""
