@@ -69,6 +69,13 @@ class EdgeSettings(CostmapServiceSettings, WaypointServiceSettings, InferenceSer
         "static map) never holds up the other robots' ticks; a robot with a new goal holds "
         "still for about a tick (`stop:planning`). False: plans are made in the tick.",
     )
+    pin_workers: bool = Field(
+        True,
+        description="`serve --workers N` with at least N cores to run on: worker k (and its "
+        "planner process) runs on the k-th of them only, so the workers do not move between "
+        "cores and preempt each other. False, or fewer cores than workers: each may run on "
+        "any of them.",
+    )
 
 
 def _costmap_stage(settings: EdgeSettings, static_map: OccupancyGrid | None) -> CostmapStage:

@@ -1,7 +1,11 @@
 """`serve --workers N`: N pipeline worker processes behind one Zenoh endpoint.
 
 Each worker is a process of its own (its own interpreter, so N workers use N cores) and
-serves its share of the robots (services.sharding). The robots still reach the edge at
+serves its share of the robots (services.sharding). With at least N cores to run on, worker
+k runs on the k-th only (`EdgeSettings.pin_workers`): left to the scheduler, two workers,
+their planner processes, the router and anything else on the box preempt one another on
+every core, each batch's wall time grows and admission takes fewer robots (at 160 robots
+on two cores: p99 58 ms unpinned, 37 ms pinned; docs/results.md). The robots still reach the edge at
 one endpoint: unless the edge itself connects to a router (client mode), this process
 opens a Zenoh router session on the edge's listen endpoints and the workers connect to
 it as clients. One worker (`--workers 1`) runs in this process on the edge's own
@@ -102,7 +106,8 @@ def serve_workers(
             router = settings.zenoh.model_copy(update={"mode": "router", "connect": []})
             stack.enter_context(open_session(router))
         slots = [
-            _WorkerSlot(context, worker_settings(settings, k), replicas) for k in range(workers)
+            _WorkerSlot(context, worker_settings(settings, k), replicas, core)
+            for k, core in enumerate(_cores_of_workers(settings, workers))
         ]
         stack.callback(lambda: [slot.stop() for slot in slots])
         for slot in slots:
@@ -120,8 +125,10 @@ def serve_workers(
 class _WorkerSlot:
     """One worker process, started again when it dies."""
 
-    def __init__(self, context: Any, settings: EdgeSettings, replicas: int) -> None:
-        self.context, self.settings, self.replicas = context, settings, replicas
+    def __init__(
+        self, context: Any, settings: EdgeSettings, replicas: int, core: int | None
+    ) -> None:
+        self.context, self.settings, self.replicas, self.core = context, settings, replicas, core
         self.process: Any = None
         self.ready: Any = None
         self._died_at: float | None = None
@@ -130,7 +137,7 @@ class _WorkerSlot:
         self.ready = self.context.Event()
         self.process = self.context.Process(
             target=_worker_main,
-            args=(self.settings.model_dump(mode="json"), self.replicas, self.ready),
+            args=(self.settings.model_dump(mode="json"), self.replicas, self.ready, self.core),
             name=self.settings.instance,
             # Not daemonic, because a worker starts a planner process of its own (daemonic
             # processes may have none); `serve_workers` stops every worker on its way out.
@@ -181,8 +188,10 @@ def _preflight(settings: EdgeSettings) -> None:
     check_planners(settings.planner_names(), settings.policy_path)
 
 
-def _worker_main(settings_json: dict, replicas: int, ready: Any) -> None:
-    """A worker process: serve until SIGTERM or SIGINT."""
+def _worker_main(settings_json: dict, replicas: int, ready: Any, core: int | None) -> None:
+    """A worker process, on `core` if given: serve until SIGTERM or SIGINT."""
+    if core is not None:
+        os.sched_setaffinity(0, {core})
     # SACP_LOG_FORMAT, as serve's; text lines name the worker (its process's name).
     setup_logging(process=settings_json.get("instance"), text_format=PROCESS_TEXT_FORMAT)
     # One worker per core: the policy's forward pass on one thread (read when torch loads,
@@ -195,6 +204,15 @@ def _worker_main(settings_json: dict, replicas: int, ready: Any) -> None:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     run_worker(EdgeSettings(**settings_json), replicas, stop, ready, freeze_heap=True)
+
+
+def _cores_of_workers(settings: EdgeSettings, workers: int) -> list[int | None]:
+    """The core each worker runs on: the k-th core this process may use for worker k where
+    pinned and there are enough of them (`EdgeSettings.pin_workers`), else None (any)."""
+    cores = sorted(os.sched_getaffinity(0))
+    if not settings.pin_workers or workers > len(cores):
+        return [None] * workers
+    return cores[:workers]
 
 
 def _local(endpoints: list[str]) -> list[str]:

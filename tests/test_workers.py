@@ -289,7 +289,15 @@ def test_a_killed_worker_process_is_replaced_and_its_robots_served_meanwhile(tmp
             agents = [stack.enter_context(RobotAgent(r, world.robot(r), settings)) for r in ROBOTS]
             owned = lambda: {i: set(h["owned"]) for i, h in _worker_health(probe).items()}  # noqa: E731
             assert wait_for(lambda: set().union(*owned().values()) == set(ROBOTS), 20.0)
-            victim = _worker_health(probe)["edge-w1"]
+            health = _worker_health(probe)
+            victim = health["edge-w1"]
+            # Each worker on a core of its own where there are two (EdgeSettings.pin_workers).
+            cores = sorted(os.sched_getaffinity(0))
+            pinned = {i: sorted(os.sched_getaffinity(h["pid"])) for i, h in health.items()}
+            if len(cores) >= 2:
+                assert pinned == {"edge-w0": [cores[0]], "edge-w1": [cores[1]]}
+            else:
+                assert pinned == {"edge-w0": cores, "edge-w1": cores}
 
             os.kill(victim["pid"], signal.SIGKILL)
             killed_at = time.monotonic()
@@ -303,6 +311,9 @@ def test_a_killed_worker_process_is_replaced_and_its_robots_served_meanwhile(tmp
                 return "edge-w1" in health and health["edge-w1"]["pid"] != victim["pid"]
 
             assert wait_for(restarted, 60.0)
+            assert os.sched_getaffinity(_worker_health(probe)["edge-w1"]["pid"]) == set(
+                pinned["edge-w1"]
+            )
             assert wait_for(lambda: owned().get("edge-w1") == set(victim["owned"]), 20.0)
             # No answer older than max_command_age was applied: each was dropped, as stale or,
             # the second answer to a seq while a robot moved between workers, as a duplicate.
