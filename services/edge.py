@@ -71,10 +71,10 @@ class EdgeSettings(CostmapServiceSettings, WaypointServiceSettings, InferenceSer
     )
     pin_workers: bool = Field(
         True,
-        description="`serve --workers N` with at least N cores to run on: worker k (and its "
-        "planner process) runs on the k-th of them only, so the workers do not move between "
-        "cores and preempt each other. False, or fewer cores than workers: each may run on "
-        "any of them.",
+        description="`serve --workers N` with exactly N cores to run on (the default N, or "
+        "`taskset -c` giving it N): worker k (and its planner process) runs on the k-th of "
+        "them only, so the workers do not move between cores and preempt each other. False, "
+        "or another number of cores: each may run on any of them.",
     )
 
 

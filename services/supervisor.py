@@ -1,7 +1,7 @@
 """`serve --workers N`: N pipeline worker processes behind one Zenoh endpoint.
 
 Each worker is a process of its own (its own interpreter, so N workers use N cores) and
-serves its share of the robots (services.sharding). With at least N cores to run on, worker
+serves its share of the robots (services.sharding). With exactly N cores to run on, worker
 k runs on the k-th only (`EdgeSettings.pin_workers`): left to the scheduler, two workers,
 their planner processes, the router and anything else on the box preempt one another on
 every core, each batch's wall time grows and admission takes fewer robots (at 160 robots
@@ -208,11 +208,14 @@ def _worker_main(settings_json: dict, replicas: int, ready: Any, core: int | Non
 
 def _cores_of_workers(settings: EdgeSettings, workers: int) -> list[int | None]:
     """The core each worker runs on: the k-th core this process may use for worker k where
-    pinned and there are enough of them (`EdgeSettings.pin_workers`), else None (any)."""
+    pinned (`EdgeSettings.pin_workers`) and there are exactly as many cores as workers (the
+    default `--workers`, or `taskset -c` giving serve its cores), else None (any): with
+    more cores than workers, which ones to take is not this process's to choose (another
+    `serve` on the same box would pin its workers to the same first cores)."""
     cores = sorted(os.sched_getaffinity(0))
-    if not settings.pin_workers or workers > len(cores):
+    if not settings.pin_workers or workers != len(cores):
         return [None] * workers
-    return cores[:workers]
+    return cores
 
 
 def _local(endpoints: list[str]) -> list[str]:

@@ -291,10 +291,10 @@ def test_a_killed_worker_process_is_replaced_and_its_robots_served_meanwhile(tmp
             assert wait_for(lambda: set().union(*owned().values()) == set(ROBOTS), 20.0)
             health = _worker_health(probe)
             victim = health["edge-w1"]
-            # Each worker on a core of its own where there are two (EdgeSettings.pin_workers).
+            # Each worker on a core of its own where serve has two (EdgeSettings.pin_workers).
             cores = sorted(os.sched_getaffinity(0))
             pinned = {i: sorted(os.sched_getaffinity(h["pid"])) for i, h in health.items()}
-            if len(cores) >= 2:
+            if len(cores) == 2:
                 assert pinned == {"edge-w0": [cores[0]], "edge-w1": [cores[1]]}
             else:
                 assert pinned == {"edge-w0": cores, "edge-w1": cores}
