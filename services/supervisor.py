@@ -5,13 +5,13 @@ serves its share of the robots (services.sharding). With exactly N cores to run 
 k runs on the k-th only (`EdgeSettings.pin_workers`): left to the scheduler, two workers,
 their planner processes, the router and anything else on the box preempt one another on
 every core, each batch's wall time grows and admission takes fewer robots (at 160 robots
-on two cores: p99 58 ms unpinned, 37 ms pinned; docs/results.md). The robots still reach the edge at
-one endpoint: unless the edge itself connects to a router (client mode), this process
-opens a Zenoh router session on the edge's listen endpoints and the workers connect to
-it as clients. One worker (`--workers 1`) runs in this process on the edge's own
-session instead: a router in front of it would only add two hops to every round trip.
-Workers of several edge boxes that reach the same Zenoh network share the robots the
-same way.
+on two cores: p99 58 ms unpinned, 37 ms pinned; docs/results.md). The robots still reach
+the edge at one endpoint: unless the edge itself connects to a router (client mode), this
+process opens a Zenoh router session on the edge's listen endpoints and the workers
+connect to it as clients. One worker (`--workers 1`) runs in this process on the edge's
+own session instead: a router in front of it would only add two hops to every round trip.
+Workers of several edge boxes that reach the same Zenoh network share the robots the same
+way.
 
 A worker that dies is started again after `RESTART_DELAY_S`; meanwhile its robots are
 served by the others, which see its liveliness token go. On stop every worker is asked to
