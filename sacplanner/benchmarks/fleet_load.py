@@ -206,7 +206,9 @@ class VirtualFleet:
         self._lag = np.full(shape, np.nan)
         self._rtt = np.full(shape, np.nan)
         self._refused = np.full(shape, np.nan)  # from scan to refusal, s
-        self._refusals = [RefusalBackoff() for _ in robots]  # touched by the callbacks only
+        # Set by the answer callbacks, asked by the sending thread: `holds` reads one float,
+        # so a tick sent as a refusal comes in is held from the next tick on, as the agent's.
+        self._refusals = [RefusalBackoff() for _ in robots]
         # Each robot's answer keys, so an answer finds its robot without parsing its key.
         self._backoff_of = {
             keys.robot_key(robot.robot_id, topic, prefix=prefix): self._refusals[robot.index]
